@@ -1,0 +1,373 @@
+//! `skillrl`: the command-line face of the library. Commands only parse arguments, call the
+//! library and print; no algorithm lives here.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use skillrl::data;
+use skillrl::env::Task;
+use skillrl::env::collect::{CollectOptions, collect};
+use skillrl::env::maze2d::Profile;
+use skillrl::env::score::Summary;
+use skillrl::eval::{EvalOptions, EvalReport, evaluate};
+use skillrl::pipeline::{self, Algo, RunConfig, UserConfig};
+use skillrl::policy::{ExpertPolicy, Policy, RandomPolicy};
+
+#[derive(Parser)]
+#[command(
+    name = "skillrl",
+    version,
+    about = "Offline RL with latent skill models: datasets, environments, training, evaluation"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Datasets in D4RL's format: generate them, inspect them.
+    #[command(subcommand)]
+    Data(DataCommand),
+    /// Train a model into a run directory (resumes if the directory holds an unfinished run).
+    #[command(subcommand)]
+    Train(TrainCommand),
+    /// Roll policies out on a task and print D4RL's normalized score (mean ± standard error).
+    Eval(EvalArgs),
+    /// List the registered tasks with their horizons and reference scores.
+    Tasks,
+}
+
+#[derive(Subcommand)]
+enum DataCommand {
+    /// Generate a task's dataset by D4RL's own procedure (expert + N(0, 0.5²) action noise).
+    Gen(GenArgs),
+    /// Print a dataset's rows, dimensions, episodes, keys and reward statistics.
+    Info(InfoArgs),
+}
+
+#[derive(Subcommand)]
+enum TrainCommand {
+    /// The skill β-VAE (encoder, decoder, prior, world model); evaluates as `skill-bc`.
+    Vae(TrainArgs),
+    /// Behaviour cloning.
+    Bc(TrainArgs),
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// A D4RL-format dataset (`skillrl data gen` makes one).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// A TOML file with [vae], [bc] and [skill_policy] sections; omitted keys keep their defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The run directory [default: runs/<algo>-<task>-s<seed>].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Seed of every stage (overrides the config's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Task to evaluate on [default: the dataset's metadata/task].
+    #[arg(long)]
+    task: Option<String>,
+    /// Training steps (overrides the config's).
+    #[arg(long)]
+    steps: Option<u64>,
+}
+
+#[derive(Args)]
+struct GenArgs {
+    /// D4RL task id, e.g. maze2d-large-v1 (`skillrl tasks` lists them).
+    task: String,
+    /// Output file [default: data/<task>.hdf5].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Rows to generate [default: D4RL's size for the task: 1M umaze, 2M medium, 4M large].
+    #[arg(long)]
+    samples: Option<usize>,
+    /// Seed of every random draw.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Physics profile: mj2 (MuJoCo 2.x, the D4RL era) or mj3 (MuJoCo ≥ 3.8).
+    #[arg(long, default_value = "mj2", value_parser = parse_profile)]
+    physics: Profile,
+}
+
+#[derive(Args)]
+struct InfoArgs {
+    /// A D4RL HDF5 file, or a Minari dataset directory / main_data.hdf5.
+    path: PathBuf,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// D4RL task id, e.g. maze2d-large-v1 [default: a run directory's own task].
+    #[arg(long)]
+    task: Option<String>,
+    /// Policies, comma-separated: `expert` (D4RL's waypoint controller, fresh plan per episode),
+    /// `random`, or a run directory made by `skillrl train`.
+    #[arg(long, value_delimiter = ',', default_value = "expert")]
+    policy: Vec<String>,
+    /// Episodes per policy.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of resets and policy randomness.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Episodes stepped in lockstep (the policy's batch).
+    #[arg(long, default_value_t = 100)]
+    batch: usize,
+    /// Physics profile: mj2 or mj3.
+    #[arg(long, default_value = "mj2", value_parser = parse_profile)]
+    physics: Profile,
+    /// Print one JSON object per policy instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_profile(s: &str) -> Result<Profile, String> {
+    Profile::parse(s).ok_or_else(|| format!("unknown physics profile `{s}`: use mj2 (MuJoCo 2.x, D4RL's) or mj3 (MuJoCo ≥ 3.8)"))
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Data(DataCommand::Gen(args)) => data_gen(args),
+        Command::Data(DataCommand::Info(args)) => data_info(args),
+        Command::Train(TrainCommand::Vae(args)) => train(Algo::SkillBc, args),
+        Command::Train(TrainCommand::Bc(args)) => train(Algo::Bc, args),
+        Command::Eval(args) => eval(args),
+        Command::Tasks => {
+            println!(
+                "{:<30} {:>6} {:>12} {:>12} {:>10}",
+                "task", "steps", "ref_min", "ref_max", "dataset"
+            );
+            for id in Task::ids() {
+                let t = Task::from_id(id)?;
+                println!(
+                    "{:<30} {:>6} {:>12.2} {:>12.2} {:>10}",
+                    t.id, t.max_episode_steps, t.ref_min, t.ref_max, t.dataset_samples
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+/// A progress bar on stderr with a rate; indicatif hides it when stderr is not a terminal.
+fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {human_pos}/{human_len} {per_sec} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar.enable_steady_tick(Duration::from_millis(200));
+    bar
+}
+
+fn data_gen(args: GenArgs) -> Result<()> {
+    let task = Task::from_id(&args.task)?;
+    let mut opts = CollectOptions::for_task(&task, args.seed);
+    opts.profile = args.physics;
+    if let Some(n) = args.samples {
+        opts.samples = n;
+    }
+    let out = args.out.unwrap_or_else(|| Path::new("data").join(format!("{}.hdf5", task.id)));
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create the output directory {}", dir.display()))?;
+    }
+    let start = Instant::now();
+    let bar = progress_bar(opts.samples as u64, &format!("generating {}", task.id));
+    let dataset = collect(&task, &opts, &mut |done| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    let generated = start.elapsed();
+    data::d4rl::save(&dataset, &out, &data::d4rl::SaveOptions::default())?;
+    println!(
+        "wrote {} ({} rows, {} segments; generated in {:.1} s, written in {:.1} s)",
+        out.display(),
+        dataset.rows(),
+        dataset.episodes().len(),
+        generated.as_secs_f64(),
+        (start.elapsed() - generated).as_secs_f64()
+    );
+    Ok(())
+}
+
+fn data_info(args: InfoArgs) -> Result<()> {
+    let d = data::load(&args.path)?;
+    let rewards: Vec<f64> = d.rewards().iter().map(|&r| f64::from(r)).collect();
+    let reward = Summary::of(&rewards);
+    let (rmin, rmax) = rewards
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+    let lengths: Vec<usize> = d.episodes().iter().map(|e| e.len()).collect();
+    let count = |flags: &[bool]| flags.iter().filter(|&&f| f).count();
+    if args.json {
+        let info = serde_json::json!({
+            "path": args.path,
+            "rows": d.rows(),
+            "obs_dim": d.obs_dim(),
+            "act_dim": d.act_dim(),
+            "episodes": d.episodes().len(),
+            "episode_length_min": lengths.iter().min(),
+            "episode_length_max": lengths.iter().max(),
+            "keys": d.keys(),
+            "reward_mean": reward.mean,
+            "reward_min": rmin,
+            "reward_max": rmax,
+            "terminals": count(d.terminals()),
+            "timeouts": count(d.timeouts()),
+        });
+        println!("{info}");
+        return Ok(());
+    }
+    println!("{}", args.path.display());
+    println!("  rows        {}", d.rows());
+    println!("  obs_dim     {}", d.obs_dim());
+    println!("  act_dim     {}", d.act_dim());
+    println!(
+        "  episodes    {} (length min {}, mean {:.1}, max {})",
+        lengths.len(),
+        lengths.iter().min().unwrap_or(&0),
+        d.rows() as f64 / lengths.len().max(1) as f64,
+        lengths.iter().max().unwrap_or(&0)
+    );
+    println!("  terminals   {}", count(d.terminals()));
+    println!("  timeouts    {}", count(d.timeouts()));
+    println!("  rewards     mean {:.4}, min {rmin}, max {rmax}", reward.mean);
+    println!("  keys        {}", d.keys().join(", "));
+    Ok(())
+}
+
+fn train(algo: Algo, args: TrainArgs) -> Result<()> {
+    let dataset = data::load(&args.dataset)?;
+    let user: UserConfig = match &args.config {
+        Some(path) => skillrl::run::read_toml_over_default(path)?,
+        None => UserConfig::default(),
+    };
+    let mut cfg = RunConfig::resolve(algo, &args.dataset, &dataset, args.task.as_deref(), user, args.seed)?;
+    if let Some(steps) = args.steps {
+        cfg.vae.train.steps = steps;
+        cfg.bc.train.steps = steps;
+    }
+    let seed = match algo {
+        Algo::Bc => cfg.bc.train.seed,
+        Algo::SkillBc => cfg.vae.train.seed,
+    };
+    let name = match algo {
+        Algo::Bc => "bc",
+        Algo::SkillBc => "skill-bc",
+    };
+    let out = args
+        .out
+        .unwrap_or_else(|| Path::new("runs").join(format!("{name}-{}-s{seed}", cfg.task)));
+    let start = Instant::now();
+    let mut bar: Option<(String, ProgressBar)> = None;
+    pipeline::train(&cfg, &dataset, &out, &mut |stage, p| {
+        if bar.as_ref().is_none_or(|(s, _)| s != stage) {
+            let b = progress_bar(p.steps, stage);
+            b.set_position(p.step.saturating_sub(1));
+            bar = Some((stage.to_string(), b));
+        }
+        let (_, b) = bar.as_ref().expect("set above");
+        b.set_position(p.step);
+        let val = p.val.map(|v| format!(" val {v:.4}")).unwrap_or_default();
+        b.set_message(format!("{stage} loss {:.4}{val}", p.loss));
+    })?;
+    if let Some((_, b)) = bar {
+        b.finish_and_clear();
+    }
+    println!(
+        "trained {} in {:.1} s; evaluate with: skillrl eval --policy {}",
+        out.display(),
+        start.elapsed().as_secs_f64(),
+        out.display()
+    );
+    Ok(())
+}
+
+/// A built-in policy by name, or the policy of a run directory, with the task it is for.
+fn make_policy(name: &str, task: Option<&str>) -> Result<(Box<dyn Policy>, Task)> {
+    if Path::new(name).join("config.toml").is_file() {
+        let (policy, run_task, _) = pipeline::load_policy(Path::new(name))?;
+        let task = match task {
+            Some(t) => Task::from_id(t)?,
+            None => run_task,
+        };
+        return Ok((policy, task));
+    }
+    let Some(task) = task else {
+        bail!("--task is required for the built-in policy `{name}`; fix: add e.g. --task maze2d-large-v1");
+    };
+    let task = Task::from_id(task)?;
+    let layout = task.maze.layout();
+    let (gi, gj) = layout.goal();
+    let policy: Box<dyn Policy> = match name {
+        "expert" => Box::new(ExpertPolicy::new(layout, [gi as f64, gj as f64])),
+        "random" => Box::new(RandomPolicy::new(2)),
+        other => bail!("unknown policy `{other}`; fix: use `expert`, `random`, or a run directory made by `skillrl train`"),
+    };
+    Ok((policy, task))
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    for name in &args.policy {
+        let (mut policy, task) = make_policy(name, args.task.as_deref())?;
+        let opts = EvalOptions {
+            episodes: args.episodes,
+            seed: args.seed,
+            batch: args.batch,
+            profile: args.physics,
+        };
+        let start = Instant::now();
+        let bar = progress_bar(
+            (args.episodes * task.max_episode_steps) as u64,
+            &format!("{} on {}", policy.name(), task.id),
+        );
+        let report = evaluate(policy.as_mut(), &task, &opts, &mut |steps| bar.set_position(steps))?;
+        bar.finish_and_clear();
+        print_report(&report, args.json, start.elapsed())?;
+    }
+    Ok(())
+}
+
+fn print_report(r: &EvalReport, json: bool, took: Duration) -> Result<()> {
+    if json {
+        let mut value = serde_json::to_value(r)?;
+        value["wall_seconds"] = serde_json::json!(took.as_secs_f64());
+        println!("{value}");
+    } else {
+        println!(
+            "{:<20} {:<8} {} episodes  normalized {:>6.1} ± {:<5.1}  return {:>6.1} ± {:<5.1}  success {:>5.1}%  ({:.2} s)",
+            r.task,
+            r.policy,
+            r.episodes,
+            r.normalized_mean,
+            r.normalized_stderr,
+            r.return_mean,
+            r.return_stderr,
+            100.0 * r.success_rate,
+            took.as_secs_f64()
+        );
+    }
+    Ok(())
+}

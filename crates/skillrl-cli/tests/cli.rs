@@ -1,0 +1,125 @@
+//! The `skillrl` binary end to end: generate, inspect, train, evaluate, and its error messages.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn skillrl(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_skillrl"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("the binary runs")
+}
+
+fn ok(dir: &Path, args: &[&str]) -> String {
+    let out = skillrl(dir, args);
+    assert!(
+        out.status.success(),
+        "skillrl {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn fails(dir: &Path, args: &[&str]) -> String {
+    let out = skillrl(dir, args);
+    assert!(!out.status.success(), "skillrl {args:?} should fail");
+    String::from_utf8(out.stderr).unwrap()
+}
+
+#[test]
+fn generate_inspect_train_and_evaluate() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        d,
+        &[
+            "data",
+            "gen",
+            "maze2d-umaze-v1",
+            "--samples",
+            "3000",
+            "--seed",
+            "1",
+            "--out",
+            "umaze.hdf5",
+        ],
+    );
+    let info: serde_json::Value = serde_json::from_str(&ok(d, &["data", "info", "umaze.hdf5", "--json"])).unwrap();
+    assert_eq!(
+        (info["rows"].as_u64(), info["obs_dim"].as_u64(), info["act_dim"].as_u64()),
+        (Some(3000), Some(4), Some(2))
+    );
+    assert!(info["episodes"].as_u64().unwrap() > 5);
+    let keys: Vec<&str> = info["keys"].as_array().unwrap().iter().map(|k| k.as_str().unwrap()).collect();
+    for key in [
+        "observations",
+        "actions",
+        "rewards",
+        "terminals",
+        "timeouts",
+        "infos/goal",
+        "infos/qpos",
+        "infos/qvel",
+    ] {
+        assert!(keys.contains(&key), "{key} missing from {keys:?}");
+    }
+    assert!(ok(d, &["data", "info", "umaze.hdf5"]).contains("rows        3000"));
+
+    let report: serde_json::Value = serde_json::from_str(&ok(
+        d,
+        &[
+            "eval",
+            "--task",
+            "maze2d-umaze-v1",
+            "--policy",
+            "expert",
+            "--episodes",
+            "5",
+            "--json",
+        ],
+    ))
+    .unwrap();
+    for field in [
+        "task",
+        "episodes",
+        "return_mean",
+        "return_stderr",
+        "normalized_mean",
+        "normalized_stderr",
+        "success_rate",
+    ] {
+        assert!(!report[field].is_null(), "eval --json lacks `{field}`: {report}");
+    }
+    assert_eq!(report["success_rate"], 1.0);
+
+    ok(d, &["train", "bc", "--dataset", "umaze.hdf5", "--steps", "5", "--out", "bc"]);
+    let bc: serde_json::Value = serde_json::from_str(&ok(d, &["eval", "--policy", "bc", "--episodes", "3", "--json"])).unwrap();
+    assert_eq!(
+        (bc["policy"].as_str(), bc["task"].as_str(), bc["episodes"].as_u64()),
+        (Some("bc"), Some("maze2d-umaze-v1"), Some(3))
+    );
+}
+
+#[test]
+fn bad_input_names_the_problem_and_the_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let err = fails(d, &["data", "info", "nowhere.hdf5"]);
+    assert!(err.contains("nowhere.hdf5") && err.contains("skillrl data gen"), "{err}");
+    let err = fails(d, &["eval", "--task", "maze2d-tiny-v1", "--policy", "expert"]);
+    assert!(
+        err.contains("unknown task `maze2d-tiny-v1`") && err.contains("maze2d-large-v1"),
+        "{err}"
+    );
+    let err = fails(d, &["eval", "--task", "maze2d-umaze-v1", "--policy", "genius"]);
+    assert!(err.contains("unknown policy `genius`") && err.contains("run directory"), "{err}");
+    let err = fails(d, &["eval", "--policy", "expert"]);
+    assert!(err.contains("--task is required"), "{err}");
+    let err = fails(d, &["data", "gen", "maze2d-umaze-v1", "--physics", "mj9"]);
+    assert!(err.contains("unknown physics profile `mj9`"), "{err}");
+    std::fs::write(d.join("bad.toml"), "[vae]\nbogus = 1\n").unwrap();
+    ok(d, &["data", "gen", "maze2d-umaze-v1", "--samples", "500", "--out", "u.hdf5"]);
+    let err = fails(d, &["train", "vae", "--dataset", "u.hdf5", "--config", "bad.toml"]);
+    assert!(err.contains("bad.toml") && err.contains("unknown field `bogus`"), "{err}");
+}

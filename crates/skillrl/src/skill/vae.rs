@@ -1,0 +1,374 @@
+//! The skill β-VAE (thesis §3.3 and §4.3.1; reference-spec.md §2).
+//!
+//! - posterior q_φ(z | τ): per-step state embedding, concatenated with the raw action, through a
+//!   stacked bidirectional GRU, pooled, then a Gaussian head;
+//! - policy decoder π_θ(a_t | s_t, z): an MLP Gaussian, or autoregressive over action dimensions
+//!   (block i sees s_t, a_t^{<i} and z);
+//! - conditional prior p_ω(z | s_t), trained jointly through the KL term;
+//! - world model p_ψ(s_{t+H} | s_t, z) on a detached z (see [`WorldModel`]).
+//!
+//! Loss, as the reference writes it (every term per time step, i.e. the ELBO divided by H):
+//! L = −(1/BH)·Σ log π(a|s,z) + β·(1/BH)·Σ KL(q ‖ p) − (1/BH)·Σ log p_ψ(s_{t+H} | s_t, sg(z)).
+
+use serde::{Deserialize, Serialize};
+
+use super::WorldModel;
+use crate::error::{Error, Result};
+use crate::nn::{
+    self, DiagGaussian, GaussianHead, GaussianHeadConfig, GaussianMlp, GaussianMlpConfig, Gru, GruConfig, Mlp, MlpConfig, Module, Tensor,
+    activation,
+};
+
+/// How the GRU's outputs become one vector per trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pooling {
+    /// The top layer's final hidden state of each direction: the forward pass after the whole
+    /// sequence and the backward pass after the whole reversed sequence.
+    FinalHidden,
+    /// The top layer's output at the last time index, as the reference does: the backward
+    /// direction then contributes a one-step summary (reference-spec.md §2.1 item 4).
+    LastStep,
+}
+
+/// The policy decoder's factorisation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DecoderKind {
+    /// One Gaussian over all action dimensions.
+    Mlp,
+    /// One scalar Gaussian per action dimension, each conditioned on the dimensions before it
+    /// (the reference's default).
+    Autoregressive,
+}
+
+/// Every shape and weight of the skill model. Defaults are the reference code's except where the
+/// doc says otherwise and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SkillVaeConfig {
+    /// Skill horizon H: actions per skill (thesis: 30 maze2d and antmaze, 20 kitchen, 10 locomotion).
+    pub horizon: usize,
+    /// Latent size (reference: 16).
+    pub z_dim: usize,
+    /// Width of every hidden layer and of the GRU (256 in both).
+    pub hidden: usize,
+    /// Stacked bidirectional GRU layers of the encoder. The thesis says 2, the reference code
+    /// runs 4; 2 is the default because it halves the encoder's cost (the dominant one).
+    pub encoder_layers: usize,
+    /// How the encoder pools over time. Default `final-hidden`: the reference's `last-step`
+    /// wastes the backward direction's whole pass on a one-step summary.
+    pub pooling: Pooling,
+    /// Policy decoder factorisation (reference default: autoregressive).
+    pub decoder: DecoderKind,
+    /// KL weight β. The reference code's default is 0.05; the thesis' appendix says 1e-3 (with
+    /// a sweep of 0.01–2 in the authors' runs). Default 0.05, the value the public results came from.
+    pub beta: f64,
+    /// Floor added to every σ (0 in the reference, which lets log-densities blow up when a σ
+    /// collapses; 1e-4 is harmless to the fit and keeps them finite).
+    pub min_std: f64,
+    /// Learn p_ω(z | s_t) (true, the reference) or use N(0, I).
+    pub conditional_prior: bool,
+    /// Train the world model alongside (needed by LDCP, OPOSM and the maze2d `q` policy).
+    pub world_model: bool,
+}
+
+impl Default for SkillVaeConfig {
+    fn default() -> Self {
+        SkillVaeConfig {
+            horizon: 30,
+            z_dim: 16,
+            hidden: 256,
+            encoder_layers: 2,
+            pooling: Pooling::FinalHidden,
+            decoder: DecoderKind::Autoregressive,
+            beta: 0.05,
+            min_std: 1e-4,
+            conditional_prior: true,
+            world_model: true,
+        }
+    }
+}
+
+impl SkillVaeConfig {
+    /// Checks every value before anything is built.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("horizon", self.horizon),
+            ("z_dim", self.z_dim),
+            ("hidden", self.hidden),
+            ("encoder_layers", self.encoder_layers),
+        ];
+        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(Error::config(
+                format!("skill model `{name}` is 0"),
+                format!("set `{name}` to a positive value (see SkillVaeConfig's defaults)"),
+            ));
+        }
+        if !(self.beta.is_finite() && self.beta >= 0.0) {
+            return Err(Error::config(
+                format!("skill model `beta` = {} is not a finite value ≥ 0", self.beta),
+                "use 0.05 (the reference) or 1e-3 (the thesis)",
+            ));
+        }
+        if !(self.min_std.is_finite() && self.min_std >= 0.0) {
+            return Err(Error::config(
+                format!("skill model `min_std` = {} is not a finite value ≥ 0", self.min_std),
+                "use 1e-4, or 0 as the reference",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// q_φ(z | s_{t..t+H−1}, a_{t..t+H−1}).
+#[derive(Module, Debug)]
+pub struct Encoder {
+    embed: Mlp,
+    gru: Gru,
+    head: GaussianHead,
+    #[module(skip)]
+    pooling: Pooling,
+}
+
+impl Encoder {
+    /// The posterior for states `[B, H, S]` and actions `[B, H, A]`.
+    pub fn forward(&self, states: Tensor<3>, actions: Tensor<3>) -> DiagGaussian<2> {
+        let embedded = activation::relu(self.embed.forward(states));
+        let (outputs, hidden) = self.gru.forward(Tensor::cat(vec![embedded, actions], 2), None);
+        let pooled = match self.pooling {
+            Pooling::LastStep => {
+                let [b, t, w] = outputs.dims();
+                outputs.narrow(1, t - 1, 1).reshape([b, w])
+            }
+            Pooling::FinalHidden => {
+                // h_n is [layers·dirs, B, H] in PyTorch's order: the top layer's two directions are last.
+                let [ld, b, h] = hidden.dims();
+                let dirs = self.gru.directions();
+                hidden.narrow(0, ld - dirs, dirs).swap_dims(0, 1).reshape([b, dirs * h])
+            }
+        };
+        self.head.forward(pooled)
+    }
+}
+
+/// π_θ(a_t | s_t, z).
+#[derive(Module, Debug)]
+pub struct PolicyDecoder {
+    /// One block (MLP decoder) or one per action dimension (autoregressive).
+    blocks: Vec<GaussianMlp>,
+    #[module(skip)]
+    kind: DecoderKind,
+}
+
+impl PolicyDecoder {
+    fn new(cfg: &SkillVaeConfig, obs_dim: usize, act_dim: usize, device: &nn::Device) -> Result<Self> {
+        let block = |extra: usize, output: usize| {
+            GaussianMlpConfig {
+                input: obs_dim + extra + cfg.z_dim,
+                hidden: cfg.hidden,
+                output,
+                min_std: cfg.min_std,
+            }
+            .init(device)
+        };
+        let blocks = match cfg.decoder {
+            DecoderKind::Mlp => vec![block(0, act_dim)?],
+            DecoderKind::Autoregressive => (0..act_dim).map(|i| block(i, 1)).collect::<Result<_>>()?,
+        };
+        Ok(PolicyDecoder { blocks, kind: cfg.decoder })
+    }
+
+    /// log π(a | s, z) summed over action dimensions, for `[..., S]`, `[..., A]`, `[..., Z]`: `[..., 1]`.
+    /// Teacher-forced: block i conditions on the data's a^{<i}.
+    pub fn log_prob<const D: usize>(&self, states: Tensor<D>, actions: Tensor<D>, z: Tensor<D>) -> Tensor<D> {
+        if self.kind == DecoderKind::Mlp {
+            return self.blocks[0].forward(Tensor::cat(vec![states, z], D - 1)).log_prob(actions);
+        }
+        (0..self.blocks.len())
+            .map(|i| {
+                self.dimension(i, states.clone(), actions.clone(), z.clone())
+                    .log_prob(actions.clone().narrow(D - 1, i, 1))
+            })
+            .reduce(|a, b| a + b)
+            .expect("at least one action dimension")
+    }
+
+    /// The autoregressive decoder's distribution of action dimension `i`; it reads a^{<i}, the
+    /// first `i` columns of `actions` (later columns are ignored, and may be anything).
+    pub fn dimension<const D: usize>(&self, i: usize, states: Tensor<D>, actions: Tensor<D>, z: Tensor<D>) -> DiagGaussian<D> {
+        assert_eq!(
+            self.kind,
+            DecoderKind::Autoregressive,
+            "only the autoregressive decoder factorises over dimensions"
+        );
+        let input = if i == 0 {
+            vec![states, z]
+        } else {
+            vec![states, actions.narrow(D - 1, 0, i), z]
+        };
+        self.blocks[i].forward(Tensor::cat(input, D - 1))
+    }
+
+    /// An action for each row of `states` `[N, S]` and `z` `[N, Z]`. `noise` `[N, A]` is the
+    /// standard-normal draw per dimension (zeros give the mean action of each block in turn).
+    pub fn sample(&self, states: Tensor<2>, z: Tensor<2>, noise: Tensor<2>) -> Tensor<2> {
+        if self.kind == DecoderKind::Mlp {
+            return self.blocks[0].forward(Tensor::cat(vec![states, z], 1)).rsample(noise);
+        }
+        // Left to right: block i sees the dimensions sampled before it.
+        let mut columns: Vec<Tensor<2>> = Vec::with_capacity(self.blocks.len());
+        for i in 0..self.blocks.len() {
+            let previous = if i == 0 { noise.clone() } else { Tensor::cat(columns.clone(), 1) };
+            columns.push(
+                self.dimension(i, states.clone(), previous, z.clone())
+                    .rsample(noise.clone().narrow(1, i, 1)),
+            );
+        }
+        Tensor::cat(columns, 1)
+    }
+}
+
+/// The loss terms of one batch (each already averaged as in the module docs).
+#[derive(Debug, Clone)]
+pub struct VaeLoss {
+    /// L_a + β·L_KL + L_s: what is minimised.
+    pub total: Tensor<1>,
+    /// Action negative log-likelihood per step.
+    pub action_nll: Tensor<1>,
+    /// KL(q ‖ p) per step.
+    pub kl: Tensor<1>,
+    /// World-model negative log-likelihood of s_{t+H}, per step (0 without a world model).
+    pub world_model_nll: Tensor<1>,
+}
+
+/// The whole skill model.
+#[derive(Module, Debug)]
+pub struct SkillVae {
+    /// q_φ(z | τ).
+    pub encoder: Encoder,
+    /// π_θ(a | s, z).
+    pub decoder: PolicyDecoder,
+    /// p_ω(z | s); `None` means N(0, I).
+    pub prior: Option<GaussianMlp>,
+    /// p_ψ(s_{t+H} | s_t, z).
+    pub world_model: Option<WorldModel>,
+    #[module(skip)]
+    beta: f64,
+    #[module(skip)]
+    horizon: usize,
+    #[module(skip)]
+    z_dim: usize,
+}
+
+impl SkillVae {
+    /// A freshly initialised model for `obs_dim`-dimensional states and `act_dim`-dimensional
+    /// actions; the weights are a function of `seed` alone.
+    pub fn new(cfg: &SkillVaeConfig, obs_dim: usize, act_dim: usize, seed: u64, device: &nn::Device) -> Result<Self> {
+        cfg.validate()?;
+        if obs_dim == 0 || act_dim == 0 {
+            return Err(Error::config(
+                format!("a skill model needs states and actions, got obs_dim {obs_dim} and act_dim {act_dim}"),
+                "check the dataset: `skillrl data info PATH`",
+            ));
+        }
+        // Every width is positive now, so the layer constructors below cannot fail.
+        let built = nn::init_seeded(device, seed, |device| {
+            Self::build(cfg, obs_dim, act_dim, device).expect("widths validated above")
+        });
+        Ok(built)
+    }
+
+    fn build(cfg: &SkillVaeConfig, obs_dim: usize, act_dim: usize, device: &nn::Device) -> Result<SkillVae> {
+        {
+            let h = cfg.hidden;
+            let gru = GruConfig::new(h + act_dim, h, cfg.encoder_layers, true);
+            let encoder = Encoder {
+                embed: MlpConfig::new(obs_dim, vec![h], h).init(device)?,
+                head: GaussianHeadConfig {
+                    min_std: cfg.min_std,
+                    ..GaussianHeadConfig::new(gru.output_size(), h, cfg.z_dim)
+                }
+                .init(device)?,
+                gru: gru.init(device)?,
+                pooling: cfg.pooling,
+            };
+            let prior = cfg
+                .conditional_prior
+                .then(|| {
+                    GaussianMlpConfig {
+                        input: obs_dim,
+                        hidden: h,
+                        output: cfg.z_dim,
+                        min_std: cfg.min_std,
+                    }
+                    .init(device)
+                })
+                .transpose()?;
+            let world_model = cfg
+                .world_model
+                .then(|| WorldModel::new(obs_dim, cfg.z_dim, h, cfg.min_std, device))
+                .transpose()?;
+            Ok(SkillVae {
+                encoder,
+                decoder: PolicyDecoder::new(cfg, obs_dim, act_dim, device)?,
+                prior,
+                world_model,
+                beta: cfg.beta,
+                horizon: cfg.horizon,
+                z_dim: cfg.z_dim,
+            })
+        }
+    }
+
+    /// p(z | s) for states `[N, S]`: the learned prior, or N(0, I).
+    pub fn prior(&self, states: Tensor<2>) -> DiagGaussian<2> {
+        match &self.prior {
+            Some(p) => p.forward(states),
+            None => {
+                let [n, _] = states.dims();
+                let device = states.device();
+                DiagGaussian {
+                    mean: Tensor::zeros([n, self.z_dim], &device),
+                    std: Tensor::ones([n, self.z_dim], &device),
+                }
+            }
+        }
+    }
+
+    /// The loss on a batch: `states` `[B, H+1, S]` (s_t..s_{t+H}), `actions` `[B, H, A]`, and the
+    /// reparameterisation noise `eps` `[B, Z]`.
+    pub fn loss(&self, states: Tensor<3>, actions: Tensor<3>, eps: Tensor<2>) -> VaeLoss {
+        let [b, h1, s] = states.dims();
+        let h = h1 - 1;
+        assert_eq!(h, self.horizon, "batch horizon {h} but the model was built for {}", self.horizon);
+        let seq = states.clone().narrow(1, 0, h);
+        let first = states.clone().narrow(1, 0, 1).reshape([b, s]);
+        let outcome = states.narrow(1, h, 1).reshape([b, s]);
+
+        let posterior = self.encoder.forward(seq.clone(), actions.clone());
+        let z = posterior.rsample(eps);
+        let [_, zd] = z.dims();
+        let z_steps = z.clone().unsqueeze_dim::<3>(1).expand([b, h, zd]);
+        let action_nll = self.decoder.log_prob(seq, actions, z_steps).mean().neg();
+
+        let kl = posterior.kl(&self.prior(first.clone())).mean().div_scalar(h as f64);
+        let world_model_nll = match &self.world_model {
+            // Detached: the world model must not shape the skills it predicts (thesis eq. 3.4).
+            Some(wm) => wm.forward(first, z.detach()).log_prob(outcome).mean().neg().div_scalar(h as f64),
+            None => Tensor::zeros([1], &kl.device()),
+        };
+        let total = action_nll.clone() + kl.clone().mul_scalar(self.beta) + world_model_nll.clone();
+        VaeLoss {
+            total,
+            action_nll,
+            kl,
+            world_model_nll,
+        }
+    }
+
+    /// The horizon H the model was built for.
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+}

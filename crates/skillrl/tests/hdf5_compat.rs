@@ -272,7 +272,9 @@ fn save_errors_name_the_problem() {
     d4rl::save(&ds, &nested, &SaveOptions::default()).unwrap();
     assert_eq!(d4rl::load(&nested).unwrap(), ds);
     // ... but a parent that is a file cannot be, and the error names it.
-    let err = d4rl::save(&ds, &nested.join("y.hdf5"), &SaveOptions::default()).unwrap_err().to_string();
+    let err = d4rl::save(&ds, &nested.join("y.hdf5"), &SaveOptions::default())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("x.hdf5"), "{err}");
     let err = d4rl::save(&ds, tmp.path(), &SaveOptions::default()).unwrap_err().to_string();
     assert!(err.contains("directory"), "{err}");

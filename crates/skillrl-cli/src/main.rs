@@ -323,7 +323,7 @@ fn make_policy(name: &str, task: Option<&str>) -> Result<(Box<dyn Policy>, Task)
     let (gi, gj) = layout.goal();
     let policy: Box<dyn Policy> = match name {
         "expert" => Box::new(ExpertPolicy::new(layout, [gi as f64, gj as f64])),
-        "random" => Box::new(RandomPolicy::new(2)),
+        "random" => Box::new(RandomPolicy::new(skillrl::env::Env::act_dim(&task.make_env(Profile::default())))),
         other => bail!("unknown policy `{other}`; fix: use `expert`, `random`, or a run directory made by `skillrl train`"),
     };
     Ok((policy, task))

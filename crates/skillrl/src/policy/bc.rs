@@ -65,7 +65,7 @@ impl BcStageConfig {
                 "set `bc.hidden`, e.g. 256",
             ));
         }
-        Ok(nn::init_seeded(device, seed, |d| cfg.init(d).expect("widths checked above")))
+        nn::try_init_seeded(device, seed, |d| cfg.init(d))
     }
 }
 

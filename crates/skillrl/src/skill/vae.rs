@@ -272,53 +272,47 @@ impl SkillVae {
                 "check the dataset: `skillrl data info PATH`",
             ));
         }
-        // Every width is positive now, so the layer constructors below cannot fail.
-        let built = nn::init_seeded(device, seed, |device| {
-            Self::build(cfg, obs_dim, act_dim, device).expect("widths validated above")
-        });
-        Ok(built)
+        nn::try_init_seeded(device, seed, |device| Self::build(cfg, obs_dim, act_dim, device))
     }
 
     fn build(cfg: &SkillVaeConfig, obs_dim: usize, act_dim: usize, device: &nn::Device) -> Result<SkillVae> {
-        {
-            let h = cfg.hidden;
-            let gru = GruConfig::new(h + act_dim, h, cfg.encoder_layers, true);
-            let encoder = Encoder {
-                embed: MlpConfig::new(obs_dim, vec![h], h).init(device)?,
-                head: GaussianHeadConfig {
+        let h = cfg.hidden;
+        let gru = GruConfig::new(h + act_dim, h, cfg.encoder_layers, true);
+        let encoder = Encoder {
+            embed: MlpConfig::new(obs_dim, vec![h], h).init(device)?,
+            head: GaussianHeadConfig {
+                min_std: cfg.min_std,
+                ..GaussianHeadConfig::new(gru.output_size(), h, cfg.z_dim)
+            }
+            .init(device)?,
+            gru: gru.init(device)?,
+            pooling: cfg.pooling,
+        };
+        let prior = cfg
+            .conditional_prior
+            .then(|| {
+                GaussianMlpConfig {
+                    input: obs_dim,
+                    hidden: h,
+                    output: cfg.z_dim,
                     min_std: cfg.min_std,
-                    ..GaussianHeadConfig::new(gru.output_size(), h, cfg.z_dim)
                 }
-                .init(device)?,
-                gru: gru.init(device)?,
-                pooling: cfg.pooling,
-            };
-            let prior = cfg
-                .conditional_prior
-                .then(|| {
-                    GaussianMlpConfig {
-                        input: obs_dim,
-                        hidden: h,
-                        output: cfg.z_dim,
-                        min_std: cfg.min_std,
-                    }
-                    .init(device)
-                })
-                .transpose()?;
-            let world_model = cfg
-                .world_model
-                .then(|| WorldModel::new(obs_dim, cfg.z_dim, h, cfg.min_std, device))
-                .transpose()?;
-            Ok(SkillVae {
-                encoder,
-                decoder: PolicyDecoder::new(cfg, obs_dim, act_dim, device)?,
-                prior,
-                world_model,
-                beta: cfg.beta,
-                horizon: cfg.horizon,
-                z_dim: cfg.z_dim,
+                .init(device)
             })
-        }
+            .transpose()?;
+        let world_model = cfg
+            .world_model
+            .then(|| WorldModel::new(obs_dim, cfg.z_dim, h, cfg.min_std, device))
+            .transpose()?;
+        Ok(SkillVae {
+            encoder,
+            decoder: PolicyDecoder::new(cfg, obs_dim, act_dim, device)?,
+            prior,
+            world_model,
+            beta: cfg.beta,
+            horizon: cfg.horizon,
+            z_dim: cfg.z_dim,
+        })
     }
 
     /// p(z | s) for states `[N, S]`: the learned prior, or N(0, I).

@@ -5,6 +5,7 @@
 //! in [`eval`].
 
 pub mod data;
+pub mod diffusion;
 pub mod env;
 pub mod error;
 pub mod eval;

@@ -9,13 +9,16 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use skillrl::data;
+use skillrl::diffusion::sampler::SamplerKind;
+use skillrl::diffusion::train::{GoalKind, PriorStageConfig};
 use skillrl::env::Task;
 use skillrl::env::collect::{CollectOptions, collect};
 use skillrl::env::maze2d::Profile;
 use skillrl::env::score::Summary;
 use skillrl::eval::{EvalOptions, EvalReport, evaluate};
-use skillrl::pipeline::{self, Algo, RunConfig, UserConfig};
+use skillrl::pipeline::{self, Algo, RunConfig, UserConfig, stage};
 use skillrl::policy::{ExpertPolicy, Policy, RandomPolicy};
+use skillrl::train::Progress;
 
 #[derive(Parser)]
 #[command(
@@ -56,6 +59,32 @@ enum TrainCommand {
     Vae(TrainArgs),
     /// Behaviour cloning.
     Bc(TrainArgs),
+    /// LDGC: the VAE, then a goal-conditioned diffusion prior on its latents.
+    Ldgc(TrainArgs),
+    /// LDCP: the VAE (with its world model), then the state-conditioned diffusion prior.
+    Ldcp(TrainArgs),
+    /// A diffusion prior on the latents of a run's trained VAE, added to that run.
+    Prior(PriorArgs),
+}
+
+#[derive(Args)]
+struct PriorArgs {
+    /// A run directory with a trained VAE (from `skillrl train vae|ldgc|ldcp`).
+    #[arg(long)]
+    vae: PathBuf,
+    /// Condition on goals too (LDGC): `infos` (the dataset's infos/goal waypoints) or `hindsight`
+    /// (positions the chunk's episode reaches later). `none`: the state-conditioned prior.
+    #[arg(long, default_value = "none", value_parser = parse_goal)]
+    goal: GoalKind,
+    /// A TOML file with the prior stage's settings (PriorStageConfig); omitted keys keep the run's.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Training steps (overrides the config's).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Seed of the stage (overrides the config's).
+    #[arg(long)]
+    seed: Option<u64>,
 }
 
 #[derive(Args)]
@@ -75,9 +104,12 @@ struct TrainArgs {
     /// Task to evaluate on [default: the dataset's metadata/task].
     #[arg(long)]
     task: Option<String>,
-    /// Training steps (overrides the config's).
+    /// Training steps of the first stage (VAE or BC), overriding the config's.
     #[arg(long)]
     steps: Option<u64>,
+    /// Training steps of the diffusion prior (LDGC, LDCP), overriding the config's.
+    #[arg(long)]
+    prior_steps: Option<u64>,
 }
 
 #[derive(Args)]
@@ -113,9 +145,26 @@ struct EvalArgs {
     #[arg(long)]
     task: Option<String>,
     /// Policies, comma-separated: `expert` (D4RL's waypoint controller, fresh plan per episode),
-    /// `random`, or a run directory made by `skillrl train`.
+    /// `random`, a run directory made by `skillrl train` (acting as its algorithm), or
+    /// `ALGO:RUNDIR` to act as another algorithm the run's stages support (`skill-bc`, `ldgc`,
+    /// `ldcp`).
     #[arg(long, value_delimiter = ',', default_value = "expert")]
     policy: Vec<String>,
+    /// Diffusion sampler of LDGC/LDCP: ddpm, ddim or dpm (DPM-Solver++(2M)) [default: the run's].
+    #[arg(long, value_parser = parse_sampler)]
+    sampler: Option<SamplerKind>,
+    /// Sampler steps (DDIM/DPM; DDPM always takes the schedule's T) [default: the run's].
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Latents drawn per decision (LDCP) [default: the run's].
+    #[arg(long)]
+    samples: Option<usize>,
+    /// Classifier-free guidance weight w, thesis form f(∅) + w·(f(s) − f(∅)) [default: the run's].
+    #[arg(long)]
+    cfg: Option<f64>,
+    /// LDCP's planning depth in skills [default: the run's].
+    #[arg(long)]
+    depth: Option<usize>,
     /// Episodes per policy.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
@@ -131,6 +180,24 @@ struct EvalArgs {
     /// Print one JSON object per policy instead of text.
     #[arg(long)]
     json: bool,
+}
+
+fn parse_sampler(s: &str) -> Result<SamplerKind, String> {
+    match s {
+        "ddpm" => Ok(SamplerKind::Ddpm),
+        "ddim" => Ok(SamplerKind::Ddim),
+        "dpm" => Ok(SamplerKind::DpmSolverPp2M),
+        other => Err(format!("unknown sampler `{other}`: use ddpm, ddim or dpm")),
+    }
+}
+
+fn parse_goal(s: &str) -> Result<GoalKind, String> {
+    match s {
+        "none" => Ok(GoalKind::None),
+        "infos" => Ok(GoalKind::Infos),
+        "hindsight" => Ok(GoalKind::Hindsight),
+        other => Err(format!("unknown goal source `{other}`: use none, infos or hindsight")),
+    }
 }
 
 fn parse_profile(s: &str) -> Result<Profile, String> {
@@ -153,6 +220,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Data(DataCommand::Info(args)) => data_info(args),
         Command::Train(TrainCommand::Vae(args)) => train(Algo::SkillBc, args),
         Command::Train(TrainCommand::Bc(args)) => train(Algo::Bc, args),
+        Command::Train(TrainCommand::Ldgc(args)) => train(Algo::Ldgc, args),
+        Command::Train(TrainCommand::Ldcp(args)) => train(Algo::Ldcp, args),
+        Command::Train(TrainCommand::Prior(args)) => train_prior(args),
         Command::Eval(args) => eval(args),
         Command::Tasks => {
             println!(
@@ -269,33 +339,17 @@ fn train(algo: Algo, args: TrainArgs) -> Result<()> {
         cfg.vae.train.steps = steps;
         cfg.bc.train.steps = steps;
     }
-    let seed = match algo {
-        Algo::Bc => cfg.bc.train.seed,
-        Algo::SkillBc => cfg.vae.train.seed,
-    };
-    let name = match algo {
-        Algo::Bc => "bc",
-        Algo::SkillBc => "skill-bc",
-    };
+    if let Some(steps) = args.prior_steps {
+        cfg.prior.train.steps = steps;
+        cfg.goal_prior.train.steps = steps;
+    }
     let out = args
         .out
-        .unwrap_or_else(|| Path::new("runs").join(format!("{name}-{}-s{seed}", cfg.task)));
+        .unwrap_or_else(|| Path::new("runs").join(format!("{}-{}-s{}", algo.name(), cfg.task, cfg.seed())));
     let start = Instant::now();
-    let mut bar: Option<(String, ProgressBar)> = None;
-    pipeline::train(&cfg, &dataset, &out, &mut |stage, p| {
-        if bar.as_ref().is_none_or(|(s, _)| s != stage) {
-            let b = progress_bar(p.steps, stage);
-            b.set_position(p.step.saturating_sub(1));
-            bar = Some((stage.to_string(), b));
-        }
-        let (_, b) = bar.as_ref().expect("set above");
-        b.set_position(p.step);
-        let val = p.val.map(|v| format!(" val {v:.4}")).unwrap_or_default();
-        b.set_message(format!("{stage} loss {:.4}{val}", p.loss));
-    })?;
-    if let Some((_, b)) = bar {
-        b.finish_and_clear();
-    }
+    let mut bars = StageBars::default();
+    pipeline::train(&cfg, &dataset, &out, &mut |stage, p| bars.show(stage, p))?;
+    bars.finish();
     println!(
         "trained {} in {:.1} s; evaluate with: skillrl eval --policy {}",
         out.display(),
@@ -305,10 +359,76 @@ fn train(algo: Algo, args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+fn train_prior(args: PriorArgs) -> Result<()> {
+    let run: RunConfig = skillrl::run::RunDir::open(&args.vae)?.config()?;
+    let current = run.prior_config(if args.goal == GoalKind::None {
+        stage::PRIOR
+    } else {
+        stage::GOAL_PRIOR
+    });
+    let mut prior: PriorStageConfig = match &args.config {
+        Some(path) => skillrl::run::read_toml_over(path, current)?,
+        None => current.clone(),
+    };
+    prior.goal = args.goal;
+    if let Some(steps) = args.steps {
+        prior.train.steps = steps;
+    }
+    if let Some(seed) = args.seed {
+        prior.train.seed = seed;
+    }
+    let start = Instant::now();
+    let mut bars = StageBars::default();
+    let (_, name) = pipeline::train_prior_stage(&args.vae, prior, &mut |stage, p| bars.show(stage, p))?;
+    bars.finish();
+    let algo = if name == stage::GOAL_PRIOR { "ldgc" } else { "ldcp" };
+    println!(
+        "trained {} in {:.1} s; evaluate with: skillrl eval --policy {algo}:{}",
+        args.vae.join(name).display(),
+        start.elapsed().as_secs_f64(),
+        args.vae.display()
+    );
+    Ok(())
+}
+
+/// One progress bar per training stage, replaced when the stage changes.
+#[derive(Default)]
+struct StageBars(Option<(String, ProgressBar)>);
+
+impl StageBars {
+    fn show(&mut self, stage: &str, p: &Progress) {
+        if self.0.as_ref().is_none_or(|(s, _)| s != stage) {
+            self.finish();
+            let b = progress_bar(p.steps, stage);
+            b.set_position(p.step.saturating_sub(1));
+            self.0 = Some((stage.to_string(), b));
+        }
+        let (_, b) = self.0.as_ref().expect("set above");
+        b.set_position(p.step);
+        let val = p.val.map(|v| format!(" val {v:.4}")).unwrap_or_default();
+        b.set_message(format!("{stage} loss {:.4}{val}", p.loss));
+    }
+
+    fn finish(&mut self) {
+        if let Some((_, b)) = self.0.take() {
+            b.finish_and_clear();
+        }
+    }
+}
+
 /// A built-in policy by name, or the policy of a run directory, with the task it is for.
-fn make_policy(name: &str, task: Option<&str>) -> Result<(Box<dyn Policy>, Task)> {
-    if Path::new(name).join("config.toml").is_file() {
-        let (policy, run_task, _) = pipeline::load_policy(Path::new(name))?;
+fn make_policy(name: &str, args: &EvalArgs) -> Result<(Box<dyn Policy>, Task)> {
+    let task = args.task.as_deref();
+    let (algo, dir) = match name.split_once(':') {
+        Some((algo, dir)) if !Path::new(name).exists() => {
+            let parsed = Algo::parse(algo)
+                .with_context(|| format!("unknown algorithm `{algo}` in `{name}`; fix: use bc, skill-bc, ldgc or ldcp before the colon"))?;
+            (Some(parsed), dir)
+        }
+        _ => (None, name),
+    };
+    if Path::new(dir).join("config.toml").is_file() {
+        let (policy, run_task, _) = pipeline::load_policy(Path::new(dir), algo, |cfg| adjust_policy(cfg, args))?;
         let task = match task {
             Some(t) => Task::from_id(t)?,
             None => run_task,
@@ -329,9 +449,32 @@ fn make_policy(name: &str, task: Option<&str>) -> Result<(Box<dyn Policy>, Task)
     Ok((policy, task))
 }
 
+/// Applies the eval command's sampler flags to a run's config.
+fn adjust_policy(cfg: &mut RunConfig, args: &EvalArgs) {
+    let sampler = &mut cfg.sampling.sampler;
+    if let Some(kind) = args.sampler {
+        sampler.kind = kind;
+        if sampler.kind == SamplerKind::Ddpm {
+            sampler.steps = None;
+        }
+    }
+    if let Some(steps) = args.steps {
+        sampler.steps = Some(steps);
+    }
+    if let Some(w) = args.cfg {
+        sampler.guidance = w;
+    }
+    if let Some(n) = args.samples {
+        cfg.sampling.samples = n;
+    }
+    if let Some(d) = args.depth {
+        cfg.ldcp.depth = d;
+    }
+}
+
 fn eval(args: EvalArgs) -> Result<()> {
     for name in &args.policy {
-        let (mut policy, task) = make_policy(name, args.task.as_deref())?;
+        let (mut policy, task) = make_policy(name, &args)?;
         let opts = EvalOptions {
             episodes: args.episodes,
             seed: args.seed,

@@ -6,10 +6,16 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::data::{self, Dataset, Meta};
+use crate::diffusion::schedule::Schedule;
+use crate::diffusion::train::{GoalKind, PriorStageConfig, train_prior};
+use crate::diffusion::{LatentPrior, PriorSampling};
 use crate::env::Task;
+use crate::env::maze2d::Profile;
 use crate::error::{Error, Result};
 use crate::nn;
 use crate::policy::bc::{BcStageConfig, train_bc};
+use crate::policy::ldcp::{LdcpConfig, LdcpPolicy};
+use crate::policy::ldgc::LdgcPolicy;
 use crate::policy::{BcPolicy, Policy, SkillBcPolicy, SkillPolicyConfig};
 use crate::run::RunDir;
 use crate::skill::SkillVae;
@@ -24,6 +30,12 @@ pub enum Algo {
     Bc,
     /// The skill VAE, acting with its prior's mean skill.
     SkillBc,
+    /// The VAE and a goal-conditioned diffusion prior, acting with the prior's draw for the task's
+    /// goal (thesis §4.3.3).
+    Ldgc,
+    /// The VAE (with its world model) and the diffusion prior, planning one or more skills ahead
+    /// (thesis §4.3.4).
+    Ldcp,
 }
 
 impl Algo {
@@ -32,8 +44,35 @@ impl Algo {
         match self {
             Algo::Bc => &["bc"],
             Algo::SkillBc => &["vae"],
+            Algo::Ldgc => &["vae", stage::GOAL_PRIOR],
+            Algo::Ldcp => &["vae", stage::PRIOR],
         }
     }
+
+    /// The name runs of this algorithm are called by (`runs/<name>-<task>-s<seed>`, `--policy name:RUNDIR`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Bc => "bc",
+            Algo::SkillBc => "skill-bc",
+            Algo::Ldgc => "ldgc",
+            Algo::Ldcp => "ldcp",
+        }
+    }
+
+    /// The algorithm called `name`.
+    pub fn parse(name: &str) -> Option<Algo> {
+        [Algo::Bc, Algo::SkillBc, Algo::Ldgc, Algo::Ldcp]
+            .into_iter()
+            .find(|a| a.name() == name)
+    }
+}
+
+/// Names of the stage directories inside a run.
+pub mod stage {
+    /// The state-conditioned diffusion prior p(z | s).
+    pub const PRIOR: &str = "prior";
+    /// The goal-conditioned diffusion prior p(z | s, g) of LDGC.
+    pub const GOAL_PRIOR: &str = "goal-prior";
 }
 
 /// Everything a run did, resolved: written to the run directory's `config.toml`.
@@ -59,11 +98,31 @@ pub struct RunConfig {
     /// How skill policies act.
     #[serde(default)]
     pub skill_policy: SkillPolicyConfig,
+    /// The state-conditioned diffusion prior stage.
+    #[serde(default)]
+    pub prior: PriorStageConfig,
+    /// The goal-conditioned diffusion prior stage (LDGC).
+    #[serde(default = "default_goal_prior")]
+    pub goal_prior: PriorStageConfig,
+    /// How the diffusion policies sample their prior.
+    #[serde(default)]
+    pub sampling: PriorSampling,
+    /// LDCP's planner.
+    #[serde(default)]
+    pub ldcp: LdcpConfig,
+}
+
+/// The goal-conditioned prior's default: hindsight goals (see [`GoalKind`]).
+pub fn default_goal_prior() -> PriorStageConfig {
+    PriorStageConfig {
+        goal: GoalKind::Hindsight,
+        ..PriorStageConfig::default()
+    }
 }
 
 /// The user's part of a run config: what a `--config FILE` holds. Dimensions and the task are
 /// filled in from the dataset by [`RunConfig::resolve`].
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct UserConfig {
     /// The skill VAE stage.
@@ -72,6 +131,28 @@ pub struct UserConfig {
     pub bc: BcStageConfig,
     /// How skill policies act.
     pub skill_policy: SkillPolicyConfig,
+    /// The state-conditioned prior stage.
+    pub prior: PriorStageConfig,
+    /// The goal-conditioned prior stage.
+    pub goal_prior: PriorStageConfig,
+    /// How the diffusion policies sample.
+    pub sampling: PriorSampling,
+    /// LDCP's planner.
+    pub ldcp: LdcpConfig,
+}
+
+impl Default for UserConfig {
+    fn default() -> Self {
+        UserConfig {
+            vae: VaeStageConfig::default(),
+            bc: BcStageConfig::default(),
+            skill_policy: SkillPolicyConfig::default(),
+            prior: PriorStageConfig::default(),
+            goal_prior: default_goal_prior(),
+            sampling: PriorSampling::default(),
+            ldcp: LdcpConfig::default(),
+        }
+    }
 }
 
 impl RunConfig {
@@ -100,10 +181,16 @@ impl RunConfig {
             mut vae,
             mut bc,
             skill_policy,
+            mut prior,
+            mut goal_prior,
+            sampling,
+            ldcp,
         } = user;
         if let Some(seed) = seed {
             vae.train.seed = seed;
             bc.train.seed = seed;
+            prior.train.seed = seed;
+            goal_prior.train.seed = seed;
         }
         let cfg = RunConfig {
             algo,
@@ -114,6 +201,10 @@ impl RunConfig {
             vae,
             bc,
             skill_policy,
+            prior,
+            goal_prior,
+            sampling,
+            ldcp,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -127,6 +218,27 @@ impl RunConfig {
                 self.vae.validate()?;
                 self.skill_policy.validate(self.vae.model.horizon)
             }
+            Algo::Ldgc | Algo::Ldcp => {
+                self.vae.validate()?;
+                self.skill_policy.validate(self.vae.model.horizon)?;
+                let prior = self.prior_config(if self.algo == Algo::Ldgc { stage::GOAL_PRIOR } else { stage::PRIOR });
+                prior.validate()?;
+                self.sampling.validate(&Schedule::new(&prior.schedule)?)?;
+                self.ldcp.validate()
+            }
+        }
+    }
+
+    /// The config of a prior stage ([`stage::PRIOR`] or [`stage::GOAL_PRIOR`]).
+    pub fn prior_config(&self, name: &str) -> &PriorStageConfig {
+        if name == stage::GOAL_PRIOR { &self.goal_prior } else { &self.prior }
+    }
+
+    /// The seed a run of this config is named by: its first stage's.
+    pub fn seed(&self) -> u64 {
+        match self.algo {
+            Algo::Bc => self.bc.train.seed,
+            _ => self.vae.train.seed,
         }
     }
 
@@ -159,44 +271,156 @@ pub fn train(cfg: &RunConfig, dataset: &Dataset, out: &Path, progress: &mut dyn 
         match stage {
             "vae" => drop(train_vae(dataset, &cfg.vae, &dir, &mut report)?),
             "bc" => drop(train_bc(dataset, &cfg.bc, &dir, &mut report)?),
+            stage::PRIOR | stage::GOAL_PRIOR => {
+                let vae = trained_vae(cfg, run.root())?;
+                drop(train_prior(dataset, &vae, cfg.prior_config(stage), &dir, &mut report)?)
+            }
             other => unreachable!("unknown stage {other}"),
         }
     }
     Ok(run)
 }
 
-/// The policy a trained run acts with, its task, and its config.
-pub fn load_policy(run_dir: &Path) -> Result<(Box<dyn Policy>, Task, RunConfig)> {
+/// Trains one prior stage into an existing run that has a trained VAE (`skillrl train prior`).
+///
+/// The stage's config is `prior` (or `goal_prior`, when `prior.goal` names a goal), and it is
+/// written into the run's config: a stage's config may change until the stage has started, and
+/// after that only the same config resumes it.
+pub fn train_prior_stage(
+    run_dir: &Path,
+    prior: PriorStageConfig,
+    progress: &mut dyn FnMut(&str, &Progress),
+) -> Result<(RunDir, &'static str)> {
     let run = RunDir::open(run_dir)?;
-    let cfg: RunConfig = run.config()?;
-    let task = Task::from_id(&cfg.task)?;
-    let device = nn::device();
-    let weights = |stage: &str| -> Result<PathBuf> {
-        let path = run_dir.join(stage).join(files::BEST);
-        if !path.is_file() {
+    let mut cfg: RunConfig = run.config()?;
+    let name = if prior.goal == GoalKind::None {
+        stage::PRIOR
+    } else {
+        stage::GOAL_PRIOR
+    };
+    if *cfg.prior_config(name) != prior {
+        if crate::train::read_state(&run_dir.join(name))?.is_some() {
             return Err(Error::config(
+                format!("{} already holds a `{name}` stage trained with another config", run_dir.display()),
                 format!(
-                    "{} has no trained `{stage}` stage ({} is missing)",
-                    run_dir.display(),
-                    path.display()
+                    "resume it with the config in {}, or delete {} to retrain",
+                    run_dir.join("config.toml").display(),
+                    run_dir.join(name).display()
                 ),
-                "finish training first: rerun the same `skillrl train` command, which resumes",
             ));
         }
-        Ok(path)
-    };
+        if name == stage::GOAL_PRIOR {
+            cfg.goal_prior = prior
+        } else {
+            cfg.prior = prior
+        };
+        run.replace_config(&cfg)?;
+    }
+    let dataset = load_dataset(&cfg)?;
+    cfg.check_dataset(&dataset)?;
+    let vae = trained_vae(&cfg, run.root())?;
+    let dir = run.stage(name)?;
+    train_prior(&dataset, &vae, cfg.prior_config(name), &dir, &mut |p| progress(name, p))?;
+    Ok((run, name))
+}
+
+/// The best weights of a trained stage, or an error that says how to get them.
+fn stage_weights(run_dir: &Path, stage: &str) -> Result<PathBuf> {
+    let path = run_dir.join(stage).join(files::BEST);
+    if !path.is_file() {
+        return Err(Error::config(
+            format!(
+                "{} has no trained `{stage}` stage ({} is missing)",
+                run_dir.display(),
+                path.display()
+            ),
+            "finish training first: rerun the same `skillrl train` command, which resumes",
+        ));
+    }
+    Ok(path)
+}
+
+/// The run's trained skill model.
+fn trained_vae(cfg: &RunConfig, run_dir: &Path) -> Result<SkillVae> {
+    let vae = SkillVae::new(&cfg.vae.model, cfg.obs_dim, cfg.act_dim, 0, &nn::device())?;
+    nn::load(vae, stage_weights(run_dir, "vae")?)
+}
+
+/// The run's trained prior of stage `name`.
+fn trained_prior(cfg: &RunConfig, run_dir: &Path, name: &str) -> Result<LatentPrior> {
+    let stage = cfg.prior_config(name);
+    let net = stage.init(cfg.vae.model.z_dim, cfg.obs_dim, 0, &nn::device())?;
+    Ok(LatentPrior::new(
+        nn::load(net, stage_weights(run_dir, name)?)?,
+        Schedule::new(&stage.schedule)?,
+    ))
+}
+
+/// The policy a trained run acts with, its task, and its config. `algo` picks another policy the
+/// run's stages support (`ldcp` from an `ldgc` run's VAE and prior, say); `adjust` may change how
+/// the policy acts (sampler, samples) before it is built.
+pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut RunConfig)) -> Result<(Box<dyn Policy>, Task, RunConfig)> {
+    let run = RunDir::open(run_dir)?;
+    let mut cfg: RunConfig = run.config()?;
+    if let Some(algo) = algo {
+        cfg.algo = algo;
+    }
+    adjust(&mut cfg);
+    cfg.validate()?;
+    let task = Task::from_id(&cfg.task)?;
+    let device = nn::device();
+    let goal = task.make_env(Profile::default()).target().map(|v| v as f32);
+    let (obs_dim, act_dim) = (cfg.obs_dim, cfg.act_dim);
     let policy: Box<dyn Policy> = match cfg.algo {
         Algo::Bc => {
-            let net = cfg.bc.init(cfg.obs_dim, cfg.act_dim, 0, &device)?;
-            Box::new(BcPolicy::new(nn::load(net, weights("bc")?)?, cfg.obs_dim, device))
+            let net = cfg.bc.init(obs_dim, act_dim, 0, &device)?;
+            Box::new(BcPolicy::new(nn::load(net, stage_weights(run_dir, "bc")?)?, obs_dim, device))
         }
-        Algo::SkillBc => {
-            let vae = SkillVae::new(&cfg.vae.model, cfg.obs_dim, cfg.act_dim, 0, &device)?;
-            let vae = nn::load(vae, weights("vae")?)?;
-            Box::new(SkillBcPolicy::new(vae, cfg.skill_policy.clone(), cfg.obs_dim, cfg.act_dim, device)?)
-        }
+        Algo::SkillBc => Box::new(SkillBcPolicy::new(
+            trained_vae(&cfg, run_dir)?,
+            cfg.skill_policy.clone(),
+            obs_dim,
+            act_dim,
+            device,
+        )?),
+        Algo::Ldgc => Box::new(LdgcPolicy::new(
+            trained_vae(&cfg, run_dir)?,
+            trained_prior(&cfg, run_dir, stage::GOAL_PRIOR)?,
+            cfg.sampling.clone(),
+            cfg.skill_policy.clone(),
+            goal_features(&cfg.goal_prior, goal)?,
+            obs_dim,
+            act_dim,
+            device,
+        )?),
+        Algo::Ldcp => Box::new(LdcpPolicy::new(
+            trained_vae(&cfg, run_dir)?,
+            trained_prior(&cfg, run_dir, stage::PRIOR)?,
+            cfg.sampling.clone(),
+            cfg.ldcp.clone(),
+            cfg.skill_policy.clone(),
+            goal,
+            obs_dim,
+            act_dim,
+            device,
+        )?),
     };
     Ok((policy, task, cfg))
+}
+
+/// The goal features a goal-conditioned prior was trained with, for the task's goal position:
+/// both of maze2d's goal sources (`infos/goal` and hindsight xy) are positions.
+fn goal_features(prior: &PriorStageConfig, goal: [f32; 2]) -> Result<Vec<f32>> {
+    if prior.goal_dims != goal.len() {
+        return Err(Error::config(
+            format!(
+                "the goal prior was trained on {}-dimensional goals; the task's goal is an xy position",
+                prior.goal_dims
+            ),
+            "train the goal prior with goal_dims = 2",
+        ));
+    }
+    Ok(goal.to_vec())
 }
 
 /// Loads the dataset a config names.

@@ -38,6 +38,8 @@ pub mod tag {
     pub const VALIDATION: u64 = 0x7661_6c00;
     /// Train/validation split.
     pub const SPLIT: u64 = 0x7370_6c00;
+    /// Draws from a diffusion prior at decision time.
+    pub const PRIOR: u64 = 0x7072_6900;
 }
 
 /// The seed for purpose `tag` of user seed `seed`.

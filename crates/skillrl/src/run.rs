@@ -31,8 +31,7 @@ impl RunDir {
     /// been made with the same config, so that a resumed run is the run it claims to be.
     pub fn create_or_resume<C: Serialize + DeserializeOwned + PartialEq>(root: &Path, config: &C) -> Result<RunDir> {
         let path = root.join("config.toml");
-        let text = toml::to_string_pretty(config)
-            .map_err(|e| Error::config(format!("cannot write the config as TOML: {e}"), "report this as a bug"))?;
+        let text = to_toml(config)?;
         if path.exists() {
             let existing: C = read_toml(&path)?;
             if existing != *config {
@@ -46,6 +45,13 @@ impl RunDir {
             fsio::write_atomic(&path, text.as_bytes())?;
         }
         Ok(RunDir { root: root.to_path_buf() })
+    }
+
+    /// Rewrites the run's config (atomically), for a stage whose config may still change because
+    /// it has not started.
+    pub fn replace_config<C: Serialize>(&self, config: &C) -> Result<()> {
+        let text = to_toml(config)?;
+        fsio::write_atomic(&self.root.join("config.toml"), text.as_bytes())
     }
 
     /// Opens an existing run.
@@ -77,6 +83,11 @@ impl RunDir {
     }
 }
 
+/// A config as the TOML a run directory keeps.
+fn to_toml<C: Serialize>(config: &C) -> Result<String> {
+    toml::to_string_pretty(config).map_err(|e| Error::config(format!("cannot write the config as TOML: {e}"), "report this as a bug"))
+}
+
 /// Reads and parses a TOML file, naming the file and the problem on failure.
 pub fn read_toml<C: DeserializeOwned>(path: &Path) -> Result<C> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
@@ -87,9 +98,14 @@ pub fn read_toml<C: DeserializeOwned>(path: &Path) -> Result<C> {
 /// at any depth. (Plain serde defaults would refill an omitted key from its *type's* default, so
 /// a `[vae.train]` table that sets only `steps` would lose the VAE's own learning rate.)
 pub fn read_toml_over_default<C: Default + Serialize + DeserializeOwned>(path: &Path) -> Result<C> {
+    read_toml_over(path, &C::default())
+}
+
+/// Reads a partial config over `base`: the keys the file sets, `base`'s values for the rest.
+pub fn read_toml_over<C: Serialize + DeserializeOwned>(path: &Path, base: &C) -> Result<C> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let user: toml::Table = toml::from_str(&text).map_err(|e| bad_toml(path, e))?;
-    let mut merged = toml::Table::try_from(C::default()).expect("a config serialises to a TOML table");
+    let mut merged = toml::Table::try_from(base).expect("a config serialises to a TOML table");
     merge(&mut merged, user);
     merged.try_into().map_err(|e| bad_toml(path, e))
 }

@@ -8,6 +8,9 @@
 //!   the same weights as training N + M in one go.
 //! - **Validation** at the end of every epoch and at the last step, on a fixed prefix of the
 //!   validation set; the best weights by validation loss are kept beside the latest.
+//! - **EMA** (optional): with `ema_decay` the loop keeps an exponential moving average of the
+//!   weights; validation and the best checkpoint then use the average, which is what a stage
+//!   deploys (the diffusion prior's usual practice).
 //! - **NaN/inf** in a loss or gradient stops training with the step, the loss terms and the
 //!   learning rate; the last checkpoint stays as it was.
 
@@ -19,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::fsio;
-use crate::nn::{self, Module, OptimConfig, Optimizer, Tensor};
+use crate::nn::{self, Ema, Module, OptimConfig, Optimizer, Tensor};
 use crate::rng::{self, Rng};
 use crate::run::MetricsLog;
 
@@ -41,6 +44,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Optimizer, learning rate and schedule.
     pub optim: OptimConfig,
+    /// Keep an exponential moving average of the weights with this decay (e.g. 0.999), validate
+    /// and select the best checkpoint with it. `None`: no average.
+    pub ema_decay: Option<f64>,
 }
 
 impl Default for TrainConfig {
@@ -53,6 +59,7 @@ impl Default for TrainConfig {
             val_batches: 20,
             seed: 0,
             optim: OptimConfig::default(),
+            ema_decay: None,
         }
     }
 }
@@ -64,6 +71,14 @@ impl TrainConfig {
             return Err(Error::config(
                 "training `batch_size`, `log_every` and `steps_per_epoch` must be positive",
                 "e.g. batch_size = 128, log_every = 50",
+            ));
+        }
+        if let Some(d) = self.ema_decay
+            && !(0.0..1.0).contains(&d)
+        {
+            return Err(Error::config(
+                format!("training `ema_decay` = {d} is outside [0, 1)"),
+                "use e.g. 0.999, or leave it out for no averaging",
             ));
         }
         self.optim.validate()
@@ -119,8 +134,10 @@ pub mod files {
     pub const LATEST: &str = "latest.safetensors";
     /// Latest optimizer state.
     pub const OPTIM: &str = "latest.optim";
-    /// Best weights by validation loss.
+    /// Best weights by validation loss (the average's, with EMA).
     pub const BEST: &str = "best.safetensors";
+    /// Latest weight average, with EMA.
+    pub const EMA: &str = "ema.safetensors";
     /// Metrics log.
     pub const METRICS: &str = "metrics.jsonl";
 }
@@ -168,6 +185,11 @@ pub fn train<O: Objective>(
         }
         None => (model, TrainState::default()),
     };
+    let mut ema = match cfg.ema_decay {
+        Some(decay) if state.step > 0 => Some(Ema::new(&nn::load(model.clone(), dir.join(files::EMA))?, decay)?),
+        Some(decay) => Some(Ema::new(&model, decay)?),
+        None => None,
+    };
     let mut metrics = MetricsLog::open(&dir.join(files::METRICS), state.step)?;
 
     let batch = cfg.batch_size.min(train_idx.len());
@@ -194,6 +216,9 @@ pub fn train<O: Objective>(
         let terms: Vec<(&str, f64)> = losses.terms.iter().map(|(name, t)| (*name, nn::scalar(t.clone()))).collect();
         let (next, stats) = optimizer.step(model, losses.total);
         model = next;
+        if let Some(ema) = &mut ema {
+            ema.update(&model);
+        }
         if !stats.loss.is_finite() || !stats.grad_norm.is_finite() {
             let detail: Vec<String> = terms.iter().map(|(n, v)| format!("{n} = {v}")).collect();
             return Err(Error::training(
@@ -224,16 +249,20 @@ pub fn train<O: Objective>(
         let epoch_end = state.step.is_multiple_of(steps_per_epoch);
         let last = state.step == cfg.steps;
         if (epoch_end || last) && !val_idx.is_empty() {
-            let val = validate(objective, &model, val_idx, batch, cfg.val_batches, noise_seed);
+            let deployed = ema.as_ref().map_or(&model, Ema::module);
+            let val = validate(objective, deployed, val_idx, batch, cfg.val_batches, noise_seed);
             metrics.append(&serde_json::json!({ "step": state.step, "split": "val", "loss": val }))?;
             if state.best_val.is_none_or(|best| val < best) {
                 state.best_val = Some(val);
                 state.best_step = Some(state.step);
-                nn::save(&model, dir.join(files::BEST))?;
+                nn::save(deployed, dir.join(files::BEST))?;
             }
             last_val = Some(val);
         }
         if epoch_end || last {
+            if let Some(ema) = &ema {
+                nn::save(ema.module(), dir.join(files::EMA))?;
+            }
             checkpoint(&model, &optimizer, &state, dir)?;
         }
         progress(&Progress {
@@ -245,7 +274,7 @@ pub fn train<O: Objective>(
     }
     if val_idx.is_empty() && !dir.join(files::BEST).exists() {
         // Without a validation set the latest weights are the best we know.
-        nn::save(&model, dir.join(files::BEST))?;
+        nn::save(ema.as_ref().map_or(&model, Ema::module), dir.join(files::BEST))?;
     }
     Ok((model, state))
 }

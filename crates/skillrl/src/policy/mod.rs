@@ -7,6 +7,9 @@
 
 pub mod bc;
 mod expert;
+mod latent_loop;
+pub mod ldcp;
+pub mod ldgc;
 mod random;
 pub mod skill_bc;
 

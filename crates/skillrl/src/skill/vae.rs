@@ -365,4 +365,9 @@ impl SkillVae {
     pub fn horizon(&self) -> usize {
         self.horizon
     }
+
+    /// The latent size.
+    pub fn z_dim(&self) -> usize {
+        self.z_dim
+    }
 }

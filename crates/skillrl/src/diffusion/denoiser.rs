@@ -1,0 +1,336 @@
+//! The denoiser f_ψ(z_t, c, t) → ẑ₀: the reference's MLP "U-Net" (reference-spec.md §3.2) with a
+//! working condition mask and with its condition and time paths factored out so that they are
+//! computed once and shared.
+//!
+//! # Architecture
+//!
+//! - time: sinusoidal features of the raw step t (128), then Linear–LN–GELU twice (→ 256);
+//! - condition c (the state, or state ⊕ goal for LDGC): Linear–LN–GELU twice (→ 256);
+//! - a body over the latent: Linear(z→128), a down path of residual blocks over the widths
+//!   128/32/16/8, an up path back with skip additions, a final block, Linear(128→z). Every block is
+//!   FiLM-modulated by the time embedding and fed LN(Linear(e_c)); the width LayerNorms between
+//!   levels are shared between the down and up paths, and each block's one LayerNorm serves its
+//!   three uses, all as in the reference.
+//!
+//! # Condition mask
+//!
+//! The reference's forward ignores its `context_mask`, so classifier-free guidance does nothing
+//! there (reference-spec §9 item 1). Here a dropped condition zeroes the condition embedding e_c:
+//! each block then sees LN(bias), a learned "∅" token.
+//!
+//! # Shared conditioning
+//!
+//! Of a block's first Linear on [x, c], the c half and the bias depend only on the condition, and
+//! the FiLM scale/shift only on t. [`Denoiser::condition`] computes the former once per condition
+//! row and [`Denoiser::time`] the latter once per step, and [`Denoiser::forward`] broadcasts both
+//! over `[conditions, samples, Z]`: sampling m latents for n states does the condition work n
+//! times instead of n·m, and the time work once per step. Training uses the same path with one
+//! sample per condition, so there is one implementation of the network.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::nn::{self, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor, activation};
+
+/// Shape of a [`Denoiser`]. Defaults are the reference's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DenoiserConfig {
+    /// Widths of the levels of the body, outermost first (reference: 128, 32, 16, 8).
+    pub widths: Vec<usize>,
+    /// Width of the time and condition embeddings (256).
+    pub embed: usize,
+    /// Sinusoidal features of t (128).
+    pub time_features: usize,
+}
+
+impl Default for DenoiserConfig {
+    fn default() -> Self {
+        DenoiserConfig {
+            widths: vec![128, 32, 16, 8],
+            embed: 256,
+            time_features: 128,
+        }
+    }
+}
+
+impl DenoiserConfig {
+    /// Every width positive, at least one level, an even number ≥ 4 of time features.
+    pub fn validate(&self) -> Result<()> {
+        if self.widths.is_empty() || self.widths.contains(&0) || self.embed == 0 {
+            return Err(Error::config(
+                format!(
+                    "denoiser widths {:?} / embed {} must be non-empty and positive",
+                    self.widths, self.embed
+                ),
+                "use the reference's widths = [128, 32, 16, 8], embed = 256",
+            ));
+        }
+        if self.time_features < 4 || !self.time_features.is_multiple_of(2) {
+            return Err(Error::config(
+                format!("denoiser `time_features` = {} must be even and ≥ 4", self.time_features),
+                "use 128 (the reference)",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Builds the network for `z_dim` latents and `cond_dim` condition features (wrap in
+    /// [`nn::init_seeded`] for reproducible weights).
+    pub fn init(&self, z_dim: usize, cond_dim: usize, device: &Device) -> Result<Denoiser> {
+        self.validate()?;
+        if z_dim == 0 || cond_dim == 0 {
+            return Err(Error::config(
+                format!("a denoiser needs latents and a condition, got z_dim {z_dim} and cond_dim {cond_dim}"),
+                "check the VAE's z_dim and the dataset's observation size",
+            ));
+        }
+        let e = self.embed;
+        let w = &self.widths;
+        let block = |d: usize| ResBlock {
+            film: LinearConfig::new(e, 2 * d).init(device),
+            cond: LinearConfig::new(e, d).init(device),
+            fc1: LinearConfig::new(2 * d, d).init(device),
+            fc2: LinearConfig::new(d, d).init(device),
+            norm: LayerNormConfig::new(d).init(device),
+        };
+        // Down path: one block per level; up path: one per level back to the top, then the final.
+        let mut blocks: Vec<ResBlock> = w.iter().map(|&d| block(d)).collect();
+        blocks.extend(w.iter().rev().skip(1).map(|&d| block(d)));
+        blocks.push(block(w[0]));
+        Ok(Denoiser {
+            time: Embedding::new(self.time_features, e, device),
+            condition: Embedding::new(cond_dim, e, device),
+            input: LinearConfig::new(z_dim, w[0]).init(device),
+            down: w.windows(2).map(|p| LinearConfig::new(p[0], p[1]).init(device)).collect(),
+            up: w.windows(2).map(|p| LinearConfig::new(p[1], p[0]).init(device)).collect(),
+            level_norms: w.iter().map(|&d| LayerNormConfig::new(d).init(device)).collect(),
+            blocks,
+            output: LinearConfig::new(w[0], z_dim).init(device),
+            time_features: self.time_features,
+            cond_dim,
+        })
+    }
+}
+
+/// Linear–LN–GELU–Linear–LN–GELU.
+#[derive(Module, Debug)]
+struct Embedding {
+    fc1: Linear,
+    ln1: LayerNorm,
+    fc2: Linear,
+    ln2: LayerNorm,
+}
+
+impl Embedding {
+    fn new(input: usize, width: usize, device: &Device) -> Self {
+        Embedding {
+            fc1: LinearConfig::new(input, width).init(device),
+            ln1: LayerNormConfig::new(width).init(device),
+            fc2: LinearConfig::new(width, width).init(device),
+            ln2: LayerNormConfig::new(width).init(device),
+        }
+    }
+
+    fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let x = activation::gelu(self.ln1.forward(self.fc1.forward(x)));
+        activation::gelu(self.ln2.forward(self.fc2.forward(x)))
+    }
+}
+
+/// One FiLM residual block of width d.
+#[derive(Module, Debug)]
+struct ResBlock {
+    /// e_t → (scale, shift).
+    film: Linear,
+    /// e_c → c.
+    cond: Linear,
+    /// [x, c] → d; applied as x·W_x + (c·W_c + b) so the second term can be shared.
+    fc1: Linear,
+    fc2: Linear,
+    /// The one LayerNorm of the block (used three times, as the reference).
+    norm: LayerNorm,
+}
+
+impl ResBlock {
+    fn width(&self) -> usize {
+        self.fc2.weight.val().dims()[0]
+    }
+
+    /// The condition's share of fc1: LN(cond(e_c))·W_c + b, for `e_c` `[N, E]` → `[N, 1, d]`.
+    fn condition_term(&self, e_c: Tensor<2>) -> Tensor<3> {
+        let d = self.width();
+        let c = self.norm.forward(self.cond.forward(e_c));
+        let w_c = self.fc1.weight.val().narrow(0, d, d);
+        let mut term = c.matmul(w_c);
+        if let Some(b) = &self.fc1.bias {
+            term = term + b.val().unsqueeze_dim(0);
+        }
+        term.unsqueeze_dim(1)
+    }
+
+    /// (1 + scale, shift) for `e_t` `[K, E]` (K = 1 or one per condition row) → two `[K, 1, d]`.
+    fn time_terms(&self, e_t: Tensor<2>) -> (Tensor<3>, Tensor<3>) {
+        let d = self.width();
+        let film = self.film.forward(e_t);
+        let scale = film.clone().narrow(1, 0, d).add_scalar(1.0).unsqueeze_dim(1);
+        let shift = film.narrow(1, d, d).unsqueeze_dim(1);
+        (scale, shift)
+    }
+
+    fn forward(&self, x: Tensor<3>, cond: &Tensor<3>, time: &(Tensor<3>, Tensor<3>)) -> Tensor<3> {
+        let d = self.width();
+        let w_x = self.fc1.weight.val().narrow(0, 0, d).unsqueeze_dim(0);
+        let h = self.norm.forward(x.clone().matmul(w_x) + cond.clone());
+        let h = activation::gelu(h * time.0.clone() + time.1.clone());
+        let h = activation::gelu(self.norm.forward(self.fc2.forward(h)));
+        h + x
+    }
+}
+
+/// The trained network (see the module docs).
+///
+/// Parameter names follow the fields: `time.fc1.weight`, `blocks.3.film.weight`, ...
+#[derive(Module, Debug)]
+pub struct Denoiser {
+    time: Embedding,
+    condition: Embedding,
+    input: Linear,
+    down: Vec<Linear>,
+    up: Vec<Linear>,
+    level_norms: Vec<LayerNorm>,
+    blocks: Vec<ResBlock>,
+    output: Linear,
+    #[module(skip)]
+    time_features: usize,
+    #[module(skip)]
+    cond_dim: usize,
+}
+
+/// The condition-dependent terms of every block, for N condition rows (see the module docs).
+#[derive(Debug, Clone)]
+pub struct Condition {
+    terms: Vec<Tensor<3>>,
+}
+
+impl Condition {
+    /// Number of condition rows.
+    pub fn len(&self) -> usize {
+        self.terms[0].dims()[0]
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The time-dependent FiLM terms of every block, for one step or one step per condition row.
+#[derive(Debug, Clone)]
+pub struct Time {
+    terms: Vec<(Tensor<3>, Tensor<3>)>,
+}
+
+impl Denoiser {
+    /// Condition features the network was built for.
+    pub fn cond_dim(&self) -> usize {
+        self.cond_dim
+    }
+
+    /// Latent size.
+    pub fn z_dim(&self) -> usize {
+        self.output.weight.val().dims()[1]
+    }
+
+    /// The condition terms for `cond` `[N, C]`. `keep` `[N]` (1 keeps, 0 drops the row's
+    /// condition, i.e. gives ∅) is the classifier-free-guidance mask; `None` keeps every row.
+    pub fn condition(&self, cond: Tensor<2>, keep: Option<Tensor<1>>) -> Condition {
+        let mut e_c = self.condition.forward(cond);
+        if let Some(keep) = keep {
+            e_c = e_c * keep.unsqueeze_dim(1);
+        }
+        Condition {
+            terms: self.blocks.iter().map(|b| b.condition_term(e_c.clone())).collect(),
+        }
+    }
+
+    /// The unconditional model's condition terms (∅), for `n` rows.
+    pub fn unconditioned(&self, n: usize, device: &Device) -> Condition {
+        let cond = Tensor::zeros([n, self.cond_dim], device);
+        self.condition(cond, Some(Tensor::zeros([n], device)))
+    }
+
+    /// The time terms for steps `t` `[K]` (raw step numbers 1..=T as floats).
+    pub fn time(&self, t: Tensor<1>) -> Time {
+        let e_t = self.time.forward(nn::sinusoidal(t, self.time_features));
+        Time {
+            terms: self.blocks.iter().map(|b| b.time_terms(e_t.clone())).collect(),
+        }
+    }
+
+    /// ẑ₀ for noisy latents `z_t` `[N, M, Z]`: M samples for each of the N condition rows of
+    /// `cond`, at the steps of `time` (one step for all, or one per condition row).
+    pub fn forward(&self, z_t: Tensor<3>, cond: &Condition, time: &Time) -> Tensor<3> {
+        let levels = self.down.len() + 1;
+        let run = |i: usize, x: Tensor<3>| self.blocks[i].forward(x, &cond.terms[i], &time.terms[i]);
+        let level = |i: usize, linear: &Linear, x: Tensor<3>| activation::gelu(self.level_norms[i].forward(linear.forward(x)));
+
+        let x0 = self.input.forward(z_t);
+        let mut skips = vec![run(0, x0.clone())];
+        for i in 1..levels {
+            let x = level(i, &self.down[i - 1], skips[i - 1].clone());
+            skips.push(run(i, x));
+        }
+        let mut u = skips[levels - 1].clone();
+        for (k, i) in (0..levels - 1).rev().enumerate() {
+            u = run(levels + k, level(i, &self.up[i], u) + skips[i].clone());
+        }
+        let u = run(2 * levels - 1, u + x0);
+        self.output.forward(u)
+    }
+
+    /// The plain training-time call: one latent per condition row, each at its own step.
+    /// `z_t` `[B, Z]`, `cond` `[B, C]`, `t` `[B]`, `keep` the guidance mask.
+    pub fn predict(&self, z_t: Tensor<2>, cond: Tensor<2>, t: Tensor<1>, keep: Option<Tensor<1>>) -> Tensor<2> {
+        let [b, z] = z_t.dims();
+        let c = self.condition(cond, keep);
+        let time = self.time(t);
+        self.forward(z_t.reshape([b, 1, z]), &c, &time).reshape([b, z])
+    }
+}
+
+/// The denoiser bound to a batch of condition rows: what a sampler drives. The latents of a call
+/// are grouped by condition row (`[row 0 sample 0, row 0 sample 1, …, row 1 sample 0, …]`), as
+/// many per row as the call brings.
+pub struct Bound<'a> {
+    net: &'a Denoiser,
+    cond: Condition,
+    uncond: Condition,
+}
+
+impl<'a> Bound<'a> {
+    /// Binds `net` to the condition rows `cond` `[N, C]`.
+    pub fn new(net: &'a Denoiser, cond: Tensor<2>) -> Self {
+        let device = cond.device();
+        Bound {
+            cond: net.condition(cond, None),
+            uncond: net.unconditioned(1, &device),
+            net,
+        }
+    }
+}
+
+impl super::X0Predictor for Bound<'_> {
+    fn predict_x0(&self, z_t: Tensor<2>, t: usize, conditioned: bool) -> Tensor<2> {
+        let [rows, z] = z_t.dims();
+        let time = self.net.time(Tensor::from_data([t as f32], &z_t.device()));
+        let (cond, n) = if conditioned {
+            (&self.cond, self.cond.len())
+        } else {
+            // ∅ is the same for every row: one condition row broadcast over all latents.
+            (&self.uncond, 1)
+        };
+        assert_eq!(rows % n, 0, "{rows} latents do not split over {n} condition rows");
+        self.net.forward(z_t.reshape([n, rows / n, z]), cond, &time).reshape([rows, z])
+    }
+}

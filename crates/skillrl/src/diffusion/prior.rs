@@ -1,0 +1,99 @@
+//! A trained diffusion prior as its users see it: the denoiser with its schedule, drawing latents
+//! for a batch of conditions (LDGC, LDCP, LDCQ's support sets, the latent figure).
+
+use serde::{Deserialize, Serialize};
+
+use super::sampler::{self, SamplerConfig, SamplerKind};
+use super::schedule::Schedule;
+use super::{Bound, Denoiser};
+use crate::error::{Error, Result};
+use crate::nn::{self, Tensor};
+use crate::rng::Rng;
+
+/// p_ψ(z | c): a denoiser and the schedule it was trained with.
+#[derive(Debug)]
+pub struct LatentPrior {
+    net: Denoiser,
+    schedule: Schedule,
+}
+
+impl LatentPrior {
+    /// The prior of a trained `net` on `schedule`.
+    pub fn new(net: Denoiser, schedule: Schedule) -> Self {
+        LatentPrior { net, schedule }
+    }
+
+    /// The network.
+    pub fn net(&self) -> &Denoiser {
+        &self.net
+    }
+
+    /// The schedule.
+    pub fn schedule(&self) -> &Schedule {
+        &self.schedule
+    }
+
+    /// `samples` latents for each row of `cond` `[N, C]`, as `[N·samples, Z]` grouped by row.
+    ///
+    /// The rows are split into `rngs.len()` equal consecutive groups (one per episode, say), and
+    /// a group's initial and ancestral noise come from its generator alone, so an episode's
+    /// latents do not depend on which other episodes share the batch. Fails if `sampler` does not
+    /// fit the schedule.
+    ///
+    /// # Panics
+    /// If `rngs` is empty or its length does not divide N.
+    pub fn sample(&self, cond: Tensor<2>, samples: usize, sampler: &SamplerConfig, rngs: &mut [Rng]) -> Result<Tensor<2>> {
+        sampler.validate(&self.schedule)?;
+        let [n, _] = cond.dims();
+        assert!(
+            !rngs.is_empty() && n.is_multiple_of(rngs.len()),
+            "{} generators do not split {n} condition rows",
+            rngs.len()
+        );
+        let device = cond.device();
+        let rows = n / rngs.len() * samples;
+        let z = self.net.z_dim();
+        let noise: Vec<Tensor<2>> = rngs.iter_mut().map(|r| nn::standard_normal(r, [rows, z], &device)).collect();
+        let bound = Bound::new(&self.net, cond);
+        Ok(sampler::sample(&bound, &self.schedule, sampler, Tensor::cat(noise, 0), rngs))
+    }
+}
+
+/// How a policy samples the prior at decision time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PriorSampling {
+    /// The sampler. Default: DDIM with 10 steps and η = 0, no extra steps, w = 1 — a tenth of
+    /// the reference's 105 evaluations per latent.
+    pub sampler: SamplerConfig,
+    /// Latents per decision for the policies that choose among several (LDCP, LDCQ; the
+    /// reference's 50). LDGC executes a single draw.
+    pub samples: usize,
+}
+
+impl Default for PriorSampling {
+    fn default() -> Self {
+        PriorSampling {
+            sampler: SamplerConfig {
+                kind: SamplerKind::Ddim,
+                steps: Some(10),
+                extra_steps: 0,
+                ..SamplerConfig::default()
+            },
+            samples: 50,
+        }
+    }
+}
+
+impl PriorSampling {
+    /// `samples` ≥ 1 and a sampler that fits `schedule`.
+    pub fn validate(&self, schedule: &Schedule) -> Result<()> {
+        if self.samples == 0 {
+            return Err(Error::config(
+                "prior sampling `samples` is 0",
+                "draw at least one latent per decision, e.g. 50",
+            ));
+        }
+        self.sampler.validate(schedule)
+    }
+}

@@ -1,0 +1,118 @@
+//! The denoiser network: the reference's architecture and size, the shared-conditioning path
+//! against the naive one, and the classifier-free-guidance mask.
+
+use skillrl::diffusion::{Bound, Denoiser, DenoiserConfig, X0Predictor};
+use skillrl::nn::{self, Tensor};
+use skillrl::rng;
+
+const Z: usize = 16;
+const S: usize = 4;
+
+fn net(seed: u64) -> Denoiser {
+    let device = nn::device();
+    nn::try_init_seeded(&device, seed, |d| DenoiserConfig::default().init(Z, S, d)).unwrap()
+}
+
+fn randn<const D: usize>(seed: u64, shape: [usize; D]) -> Tensor<D> {
+    nn::standard_normal(&mut rng::seeded(seed), shape, &nn::device())
+}
+
+fn max_abs_diff(a: Tensor<2>, b: Tensor<2>) -> f32 {
+    nn::to_vec(a)
+        .iter()
+        .zip(nn::to_vec(b))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Parameter count from reference-spec §3.2, layer by layer.
+#[test]
+fn has_the_reference_architecture() {
+    let linear = |i: usize, o: usize| i * o + o;
+    let ln = |d: usize| 2 * d;
+    let embedding = |i: usize| linear(i, 256) + ln(256) + linear(256, 256) + ln(256);
+    let block = |d: usize| linear(256, 2 * d) + linear(256, d) + linear(2 * d, d) + linear(d, d) + ln(d);
+    let widths = [128, 32, 16, 8];
+    let expected = embedding(128)
+        + embedding(S)
+        + linear(Z, 128)
+        + linear(128, 32) + linear(32, 16) + linear(16, 8) // down
+        + linear(8, 16) + linear(16, 32) + linear(32, 128) // up
+        + widths.iter().map(|&d| ln(d)).sum::<usize>() // shared level norms
+        + widths.iter().map(|&d| block(d)).sum::<usize>() // down blocks
+        + [16, 32, 128, 128].iter().map(|&d| block(d)).sum::<usize>() // up blocks + final
+        + linear(128, Z);
+    let params: usize = nn::named_params(&net(0)).iter().map(|(_, _, v)| v.len()).sum();
+    assert_eq!(params, expected);
+    // The spec's "≈0.72 M parameters" (z = 16).
+    assert!((700_000..740_000).contains(&params), "{params}");
+}
+
+/// Sampling M latents for N states through the shared condition and time terms gives what the
+/// plain per-row call gives on the repeated rows.
+#[test]
+fn shared_conditioning_equals_the_per_sample_forward() {
+    let net = net(1);
+    let (n, m) = (3, 5);
+    let states = randn(2, [n, S]);
+    let z_t = randn(3, [n * m, Z]);
+    let t = 37;
+    let shared = Bound::new(&net, states.clone()).predict_x0(z_t.clone(), t, true);
+
+    let repeated = states.unsqueeze_dim::<3>(1).repeat_dim(1, m).reshape([n * m, S]);
+    let ts = Tensor::<1>::full([n * m], t as f32, &nn::device());
+    let naive = net.predict(z_t, repeated, ts, None);
+    let diff = max_abs_diff(shared, naive);
+    assert!(diff < 1e-5, "shared vs naive: {diff}");
+}
+
+/// Each row may sit at its own step (training) and the result matches one row at a time.
+#[test]
+fn per_row_steps_match_single_rows() {
+    let net = net(4);
+    let states = randn(5, [4, S]);
+    let z_t = randn(6, [4, Z]);
+    let steps = [1.0f32, 10.0, 50.0, 100.0];
+    let batched = nn::to_vec(net.predict(z_t.clone(), states.clone(), nn::tensor_from(&steps, [4], &nn::device()), None));
+    for (i, &t) in steps.iter().enumerate() {
+        let one = net.predict(
+            z_t.clone().narrow(0, i, 1),
+            states.clone().narrow(0, i, 1),
+            nn::tensor_from(&[t], [1], &nn::device()),
+            None,
+        );
+        for (a, b) in nn::to_vec(one).iter().zip(&batched[i * Z..(i + 1) * Z]) {
+            assert!((a - b).abs() < 1e-5);
+        }
+    }
+}
+
+/// The mask works (the reference's network ignores it): a kept condition changes the output, a
+/// dropped one makes the output independent of the condition and equal to the ∅ path the
+/// sampler uses.
+#[test]
+fn condition_mask_really_changes_the_output() {
+    let net = net(7);
+    let device = nn::device();
+    let z_t = randn(8, [2, Z]);
+    let t = Tensor::<1>::full([2], 20.0, &device);
+    let (a, b) = (randn(9, [2, S]), randn(10, [2, S]));
+    let keep = Tensor::<1>::ones([2], &device);
+    let drop = Tensor::<1>::zeros([2], &device);
+
+    let kept_a = net.predict(z_t.clone(), a.clone(), t.clone(), Some(keep.clone()));
+    let kept_b = net.predict(z_t.clone(), b.clone(), t.clone(), Some(keep));
+    assert!(max_abs_diff(kept_a.clone(), kept_b) > 1e-3, "the condition has no effect");
+
+    let dropped_a = net.predict(z_t.clone(), a.clone(), t.clone(), Some(drop.clone()));
+    let dropped_b = net.predict(z_t.clone(), b, t, Some(drop));
+    assert_eq!(
+        nn::to_vec(dropped_a.clone()),
+        nn::to_vec(dropped_b),
+        "a dropped condition still leaks"
+    );
+    assert!(max_abs_diff(kept_a, dropped_a.clone()) > 1e-3, "dropping changes nothing");
+
+    let unconditional = Bound::new(&net, a).predict_x0(z_t, 20, false);
+    assert!(max_abs_diff(unconditional, dropped_a) < 1e-5);
+}

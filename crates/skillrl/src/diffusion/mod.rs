@@ -5,6 +5,12 @@
 //! every sampler is written in terms of that prediction through [`X0Predictor`], so a sampler can
 //! be tested against an analytic model and run unchanged on the trained network.
 
+pub mod sampler;
+pub mod schedule;
+
+pub use sampler::{DdpmVariance, SamplerConfig, SamplerKind, sample, sample_n};
+pub use schedule::{AlphaBarMode, BetaSchedule, Schedule, ScheduleConfig};
+
 use crate::nn::Tensor;
 
 /// What a sampler needs from a denoiser: the predicted clean latent.

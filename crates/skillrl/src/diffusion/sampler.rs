@@ -10,7 +10,7 @@
 //!
 //! # Timesteps
 //!
-//! DDIM and DPM-Solver++ visit M ≤ T steps spaced "trailing" (Lin et al. 2024, Table 2):
+//! DDIM and DPM-Solver++ visit M ≤ T steps spaced "trailing" (Lin et al. 2024):
 //! t_i = T − round(i·T/M) for i = 0..M−1, then 0. The first step is always t = T, the only step
 //! whose input distribution the sampler controls (it is the noise); "leading" spacing would
 //! start at a t < T and, with zero terminal SNR, never use the pure-noise step at all. T = 100 and
@@ -188,21 +188,13 @@ impl SamplerConfig {
 
 /// Runs the reverse process from the initial latents `noise` (z_T, `[N, Z]`, normally N(0, I))
 /// and returns z₀ `[N, Z]` on the same device. Ancestral noise (DDPM; DDIM with η > 0) is drawn
-/// through [`nn::standard_normal`], one `[N, Z]` draw per noisy step in step order, with the rows
-/// split into `rngs.len()` equal consecutive groups and group k's rows drawn from `rngs[k]` alone
-/// (one generator per episode keeps an episode's draws independent of its batch). A result is a
-/// function of `noise` and the generators' states alone.
+/// from `rng` through [`nn::standard_normal`], one `[N, Z]` draw per noisy step in step order, so
+/// a result is a function of `noise` and `rng`'s state alone.
 ///
 /// # Panics
 /// If `cfg.validate(schedule)` fails (validate configs when they are loaded), or if the model
 /// returns a prediction of another shape.
-pub fn sample<M: X0Predictor + ?Sized>(
-    model: &M,
-    schedule: &Schedule,
-    cfg: &SamplerConfig,
-    noise: Tensor<2>,
-    rngs: &mut [Rng],
-) -> Tensor<2> {
+pub fn sample<M: X0Predictor + ?Sized>(model: &M, schedule: &Schedule, cfg: &SamplerConfig, noise: Tensor<2>, rng: &mut Rng) -> Tensor<2> {
     if let Err(e) = cfg.validate(schedule) {
         panic!("diffusion::sample: {e}");
     }
@@ -214,13 +206,13 @@ pub fn sample<M: X0Predictor + ?Sized>(
         SamplerKind::Ddpm => {
             for &t in &ts[..ts.len() - 1] {
                 let x0 = guided(model, z.clone(), t, cfg.guidance, shape);
-                z = ddpm_step(schedule, t, cfg.ddpm_variance).apply(z, x0, rngs, &device);
+                z = ddpm_step(schedule, t, cfg.ddpm_variance).apply(z, x0, rng, &device);
             }
         }
         SamplerKind::Ddim => {
             for w in ts.windows(2) {
                 let x0 = guided(model, z.clone(), w[0], cfg.guidance, shape);
-                z = ddim_step(schedule, w[0], w[1], cfg.eta).apply(z, x0, rngs, &device);
+                z = ddim_step(schedule, w[0], w[1], cfg.eta).apply(z, x0, rng, &device);
             }
         }
         SamplerKind::DpmSolverPp2M => {
@@ -237,7 +229,7 @@ pub fn sample<M: X0Predictor + ?Sized>(
                     _ => x0.clone(),
                 };
                 // The first-order exponential-integrator coefficients are DDIM's at η = 0.
-                z = ddim_step(schedule, t, s, 0.0).apply(z, d, rngs, &device);
+                z = ddim_step(schedule, t, s, 0.0).apply(z, d, rng, &device);
                 history = Some((x0, h));
             }
         }
@@ -245,7 +237,7 @@ pub fn sample<M: X0Predictor + ?Sized>(
     let last = ddpm_step(schedule, 1, cfg.ddpm_variance);
     for _ in 0..cfg.extra_steps {
         let x0 = guided(model, z.clone(), 1, cfg.guidance, shape);
-        z = last.apply(z, x0, rngs, &device);
+        z = last.apply(z, x0, rng, &device);
     }
     z
 }
@@ -264,7 +256,7 @@ pub fn sample_n<M: X0Predictor + ?Sized>(
     rng: &mut Rng,
 ) -> Tensor<2> {
     let noise = nn::standard_normal(rng, shape, device);
-    sample(model, schedule, cfg, noise, std::slice::from_mut(rng))
+    sample(model, schedule, cfg, noise, rng)
 }
 
 /// The guided prediction f(∅) + w·(f(s) − f(∅)), skipping the branch that w = 1 or w = 0 does
@@ -298,10 +290,10 @@ struct Step {
 }
 
 impl Step {
-    fn apply(self, z: Tensor<2>, x0: Tensor<2>, rngs: &mut [Rng], device: &Device) -> Tensor<2> {
+    fn apply(self, z: Tensor<2>, x0: Tensor<2>, rng: &mut Rng, device: &Device) -> Tensor<2> {
         let mean = z.clone().mul_scalar(self.z) + x0.mul_scalar(self.x0);
         if self.sigma > 0.0 {
-            mean + group_noise(rngs, z.dims(), device).mul_scalar(self.sigma)
+            mean + nn::standard_normal(rng, z.dims(), device).mul_scalar(self.sigma)
         } else {
             mean
         }
@@ -531,20 +523,4 @@ mod tests {
         assert_eq!(cfg.extra_steps, 5);
         assert!(toml::from_str::<SamplerConfig>("sampler = \"ddim\"\n").is_err());
     }
-}
-
-/// N(0, I) of `shape` whose rows are split into `rngs.len()` equal consecutive groups, group k
-/// drawn from `rngs[k]` alone.
-fn group_noise(rngs: &mut [Rng], shape: [usize; 2], device: &Device) -> Tensor<2> {
-    let [rows, z] = shape;
-    assert!(
-        !rngs.is_empty() && rows.is_multiple_of(rngs.len()),
-        "{} generators do not split {rows} latents",
-        rngs.len()
-    );
-    if rngs.len() == 1 {
-        return nn::standard_normal(&mut rngs[0], shape, device);
-    }
-    let per = rows / rngs.len();
-    Tensor::cat(rngs.iter_mut().map(|r| nn::standard_normal(r, [per, z], device)).collect(), 0)
 }

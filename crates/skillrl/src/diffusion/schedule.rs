@@ -288,10 +288,7 @@ mod tests {
         assert_eq!(s.alpha_bar(0), 1.0 - b1);
         assert_eq!(s.alpha_bar(1), (1.0 - b1) * (1.0 - b1));
         assert!((s.beta(100) - 0.02).abs() < 1e-15);
-        // reference-spec §3.3: ᾱ_T = 0.3635, √ᾱ_T = 0.603, SNR_T = 0.571.
-        assert!((s.alpha_bar(100) - 0.3635).abs() < 5e-5, "ᾱ_T = {}", s.alpha_bar(100));
-        assert!((s.alpha_bar(100).sqrt() - 0.603).abs() < 5e-4);
-        assert!((s.snr(100) - 0.571).abs() < 5e-4, "SNR_T = {}", s.snr(100));
+        // reference-spec §3.3 (T = 100 is checked in tests/diffusion_sampler.rs): T = 200 gives ᾱ_T = 0.132.
         let long = schedule(200, BetaSchedule::default(), AlphaBarMode::Reference, false);
         assert!((long.alpha_bar(200) - 0.132).abs() < 5e-4, "T = 200: ᾱ_T = {}", long.alpha_bar(200));
     }

@@ -5,9 +5,14 @@
 //! every sampler is written in terms of that prediction through [`X0Predictor`], so a sampler can
 //! be tested against an analytic model and run unchanged on the trained network.
 
+pub mod denoiser;
+pub mod prior;
 pub mod sampler;
 pub mod schedule;
+pub mod train;
 
+pub use denoiser::{Bound, Denoiser, DenoiserConfig};
+pub use prior::{LatentPrior, PriorSampling};
 pub use sampler::{DdpmVariance, SamplerConfig, SamplerKind, sample, sample_n};
 pub use schedule::{AlphaBarMode, BetaSchedule, Schedule, ScheduleConfig};
 

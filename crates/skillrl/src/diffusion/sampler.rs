@@ -195,6 +195,22 @@ impl SamplerConfig {
 /// If `cfg.validate(schedule)` fails (validate configs when they are loaded), or if the model
 /// returns a prediction of another shape.
 pub fn sample<M: X0Predictor + ?Sized>(model: &M, schedule: &Schedule, cfg: &SamplerConfig, noise: Tensor<2>, rng: &mut Rng) -> Tensor<2> {
+    sample_grouped(model, schedule, cfg, noise, std::slice::from_mut(rng))
+}
+
+/// [`sample`] with the rows split into `rngs.len()` equal consecutive groups, group k's ancestral
+/// noise drawn from `rngs[k]` alone: with one generator per episode, an episode's draws do not
+/// depend on which other episodes share its batch.
+///
+/// # Panics
+/// As [`sample`], and if `rngs` is empty or its length does not divide N.
+pub fn sample_grouped<M: X0Predictor + ?Sized>(
+    model: &M,
+    schedule: &Schedule,
+    cfg: &SamplerConfig,
+    noise: Tensor<2>,
+    rngs: &mut [Rng],
+) -> Tensor<2> {
     if let Err(e) = cfg.validate(schedule) {
         panic!("diffusion::sample: {e}");
     }
@@ -206,13 +222,13 @@ pub fn sample<M: X0Predictor + ?Sized>(model: &M, schedule: &Schedule, cfg: &Sam
         SamplerKind::Ddpm => {
             for &t in &ts[..ts.len() - 1] {
                 let x0 = guided(model, z.clone(), t, cfg.guidance, shape);
-                z = ddpm_step(schedule, t, cfg.ddpm_variance).apply(z, x0, rng, &device);
+                z = ddpm_step(schedule, t, cfg.ddpm_variance).apply(z, x0, rngs, &device);
             }
         }
         SamplerKind::Ddim => {
             for w in ts.windows(2) {
                 let x0 = guided(model, z.clone(), w[0], cfg.guidance, shape);
-                z = ddim_step(schedule, w[0], w[1], cfg.eta).apply(z, x0, rng, &device);
+                z = ddim_step(schedule, w[0], w[1], cfg.eta).apply(z, x0, rngs, &device);
             }
         }
         SamplerKind::DpmSolverPp2M => {
@@ -229,7 +245,7 @@ pub fn sample<M: X0Predictor + ?Sized>(model: &M, schedule: &Schedule, cfg: &Sam
                     _ => x0.clone(),
                 };
                 // The first-order exponential-integrator coefficients are DDIM's at η = 0.
-                z = ddim_step(schedule, t, s, 0.0).apply(z, d, rng, &device);
+                z = ddim_step(schedule, t, s, 0.0).apply(z, d, rngs, &device);
                 history = Some((x0, h));
             }
         }
@@ -237,7 +253,7 @@ pub fn sample<M: X0Predictor + ?Sized>(model: &M, schedule: &Schedule, cfg: &Sam
     let last = ddpm_step(schedule, 1, cfg.ddpm_variance);
     for _ in 0..cfg.extra_steps {
         let x0 = guided(model, z.clone(), 1, cfg.guidance, shape);
-        z = last.apply(z, x0, rng, &device);
+        z = last.apply(z, x0, rngs, &device);
     }
     z
 }
@@ -290,10 +306,10 @@ struct Step {
 }
 
 impl Step {
-    fn apply(self, z: Tensor<2>, x0: Tensor<2>, rng: &mut Rng, device: &Device) -> Tensor<2> {
+    fn apply(self, z: Tensor<2>, x0: Tensor<2>, rngs: &mut [Rng], device: &Device) -> Tensor<2> {
         let mean = z.clone().mul_scalar(self.z) + x0.mul_scalar(self.x0);
         if self.sigma > 0.0 {
-            mean + nn::standard_normal(rng, z.dims(), device).mul_scalar(self.sigma)
+            mean + group_noise(rngs, z.dims(), device).mul_scalar(self.sigma)
         } else {
             mean
         }
@@ -523,4 +539,20 @@ mod tests {
         assert_eq!(cfg.extra_steps, 5);
         assert!(toml::from_str::<SamplerConfig>("sampler = \"ddim\"\n").is_err());
     }
+}
+
+/// N(0, I) of `shape` whose rows are split into `rngs.len()` equal consecutive groups, group k
+/// drawn from `rngs[k]` alone.
+fn group_noise(rngs: &mut [Rng], shape: [usize; 2], device: &Device) -> Tensor<2> {
+    let [rows, z] = shape;
+    assert!(
+        !rngs.is_empty() && rows.is_multiple_of(rngs.len()),
+        "{} generators do not split {rows} latents",
+        rngs.len()
+    );
+    if rngs.len() == 1 {
+        return nn::standard_normal(&mut rngs[0], shape, device);
+    }
+    let per = rows / rngs.len();
+    Tensor::cat(rngs.iter_mut().map(|r| nn::standard_normal(r, [per, z], device)).collect(), 0)
 }

@@ -13,6 +13,7 @@ pub mod fsio;
 pub mod nn;
 pub mod pipeline;
 pub mod policy;
+pub mod q;
 pub mod rng;
 pub mod run;
 pub mod skill;

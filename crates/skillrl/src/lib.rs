@@ -12,6 +12,7 @@ pub mod eval;
 pub mod fsio;
 pub mod nn;
 pub mod pipeline;
+pub mod plan;
 pub mod policy;
 pub mod rng;
 pub mod run;

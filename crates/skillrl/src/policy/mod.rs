@@ -7,11 +7,14 @@
 
 pub mod bc;
 mod expert;
+mod latent_loop;
+pub mod oposm;
 mod random;
 pub mod skill_bc;
 
 pub use bc::BcPolicy;
 pub use expert::ExpertPolicy;
+pub use oposm::{OposmConfig, OposmPolicy};
 pub use random::RandomPolicy;
 pub use skill_bc::{Decode, SkillBcPolicy, SkillPolicyConfig};
 

@@ -2,13 +2,12 @@
 //! decode it with π_θ(a | s, z) closed loop (the current state at every step) until the next
 //! replanning step, every k ≤ H steps.
 
-use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::Policy;
+use super::latent_loop::LatentLoop;
 use crate::error::{Error, Result};
-use crate::nn::{self, Device, Tensor};
-use crate::rng::{self, Rng};
+use crate::nn::Device;
 use crate::skill::SkillVae;
 
 /// How a skill policy turns a latent into actions.
@@ -59,13 +58,7 @@ impl SkillPolicyConfig {
 /// Executes the prior's mean skill.
 pub struct SkillBcPolicy {
     vae: SkillVae,
-    cfg: SkillPolicyConfig,
-    obs_dim: usize,
-    act_dim: usize,
-    device: Device,
-    z: Option<Tensor<2>>,
-    t: usize,
-    rngs: Vec<Rng>,
+    exec: LatentLoop,
 }
 
 impl SkillBcPolicy {
@@ -74,13 +67,7 @@ impl SkillBcPolicy {
         cfg.validate(vae.horizon())?;
         Ok(SkillBcPolicy {
             vae,
-            cfg,
-            obs_dim,
-            act_dim,
-            device,
-            z: None,
-            t: 0,
-            rngs: Vec::new(),
+            exec: LatentLoop::new(cfg, obs_dim, act_dim, device),
         })
     }
 }
@@ -91,32 +78,11 @@ impl Policy for SkillBcPolicy {
     }
 
     fn reset(&mut self, seeds: &[u64]) {
-        self.rngs = seeds.iter().map(|&s| rng::seeded(s)).collect();
-        self.z = None;
-        self.t = 0;
+        self.exec.reset(seeds);
     }
 
     fn act(&mut self, obs: &[f64], actions: &mut [f64]) -> Result<()> {
-        let n = obs.len() / self.obs_dim;
-        let states = nn::tensor_from(&obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), [n, self.obs_dim], &self.device);
-        if self.t.is_multiple_of(self.cfg.replan_every) || self.z.is_none() {
-            self.z = Some(self.vae.prior(states.clone()).mean);
-        }
-        self.t += 1;
-        let noise: Vec<f32> = match self.cfg.decode {
-            Decode::Mean => vec![0.0; n * self.act_dim],
-            // Each episode draws from its own stream, so its actions do not depend on the batch.
-            Decode::Sample => self
-                .rngs
-                .iter_mut()
-                .flat_map(|r| (0..self.act_dim).map(|_| StandardNormal.sample(r)).collect::<Vec<f32>>())
-                .collect(),
-        };
-        let noise = nn::tensor_from(&noise, [n, self.act_dim], &self.device);
-        let a = nn::to_vec(self.vae.decoder.sample(states, self.z.clone().expect("set above"), noise));
-        for (dst, src) in actions.iter_mut().zip(a) {
-            *dst = f64::from(src);
-        }
-        Ok(())
+        let vae = &self.vae;
+        self.exec.act(vae, obs, actions, |states| Ok(vae.prior(states).mean))
     }
 }

@@ -10,11 +10,13 @@ mod expert;
 mod latent_loop;
 pub mod ldcp;
 pub mod ldgc;
+pub mod oposm;
 mod random;
 pub mod skill_bc;
 
 pub use bc::BcPolicy;
 pub use expert::ExpertPolicy;
+pub use oposm::{OposmConfig, OposmPolicy};
 pub use random::RandomPolicy;
 pub use skill_bc::{Decode, SkillBcPolicy, SkillPolicyConfig};
 

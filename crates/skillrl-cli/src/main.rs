@@ -63,6 +63,8 @@ enum TrainCommand {
     Ldgc(TrainArgs),
     /// LDCP: the VAE (with its world model), then the state-conditioned diffusion prior.
     Ldcp(TrainArgs),
+    /// OPOSM: the VAE (with its world model), planned with CEM at evaluation.
+    Oposm(TrainArgs),
     /// A diffusion prior on the latents of a run's trained VAE, added to that run.
     Prior(PriorArgs),
 }
@@ -147,7 +149,7 @@ struct EvalArgs {
     /// Policies, comma-separated: `expert` (D4RL's waypoint controller, fresh plan per episode),
     /// `random`, a run directory made by `skillrl train` (acting as its algorithm), or
     /// `ALGO:RUNDIR` to act as another algorithm the run's stages support (`skill-bc`, `ldgc`,
-    /// `ldcp`).
+    /// `ldcp`, `oposm`).
     #[arg(long, value_delimiter = ',', default_value = "expert")]
     policy: Vec<String>,
     /// Diffusion sampler of LDGC/LDCP: ddpm, ddim or dpm (DPM-Solver++(2M)) [default: the run's].
@@ -222,6 +224,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Bc(args)) => train(Algo::Bc, args),
         Command::Train(TrainCommand::Ldgc(args)) => train(Algo::Ldgc, args),
         Command::Train(TrainCommand::Ldcp(args)) => train(Algo::Ldcp, args),
+        Command::Train(TrainCommand::Oposm(args)) => train(Algo::Oposm, args),
         Command::Train(TrainCommand::Prior(args)) => train_prior(args),
         Command::Eval(args) => eval(args),
         Command::Tasks => {
@@ -422,7 +425,7 @@ fn make_policy(name: &str, args: &EvalArgs) -> Result<(Box<dyn Policy>, Task)> {
     let (algo, dir) = match name.split_once(':') {
         Some((algo, dir)) if !Path::new(name).exists() => {
             let parsed = Algo::parse(algo)
-                .with_context(|| format!("unknown algorithm `{algo}` in `{name}`; fix: use bc, skill-bc, ldgc or ldcp before the colon"))?;
+                .with_context(|| format!("unknown algorithm `{algo}` in `{name}`; fix: use bc, skill-bc, ldgc, ldcp or oposm before the colon"))?;
             (Some(parsed), dir)
         }
         _ => (None, name),

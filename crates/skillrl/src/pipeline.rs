@@ -16,7 +16,8 @@ use crate::nn;
 use crate::policy::bc::{BcStageConfig, train_bc};
 use crate::policy::ldcp::{LdcpConfig, LdcpPolicy};
 use crate::policy::ldgc::LdgcPolicy;
-use crate::policy::{BcPolicy, Policy, SkillBcPolicy, SkillPolicyConfig};
+use crate::plan::CemConfig;
+use crate::policy::{BcPolicy, OposmConfig, OposmPolicy, Policy, SkillBcPolicy, SkillPolicyConfig};
 use crate::run::RunDir;
 use crate::skill::SkillVae;
 use crate::skill::train::{VaeStageConfig, train_vae};
@@ -36,6 +37,9 @@ pub enum Algo {
     /// The VAE (with its world model) and the diffusion prior, planning one or more skills ahead
     /// (thesis §4.3.4).
     Ldcp,
+    /// The VAE (with its world model), planning skills with CEM in the prior-whitened latent
+    /// space (OPOSM, thesis §3.3).
+    Oposm,
 }
 
 impl Algo {
@@ -46,6 +50,7 @@ impl Algo {
             Algo::SkillBc => &["vae"],
             Algo::Ldgc => &["vae", stage::GOAL_PRIOR],
             Algo::Ldcp => &["vae", stage::PRIOR],
+            Algo::Oposm => &["vae"],
         }
     }
 
@@ -56,12 +61,13 @@ impl Algo {
             Algo::SkillBc => "skill-bc",
             Algo::Ldgc => "ldgc",
             Algo::Ldcp => "ldcp",
+            Algo::Oposm => "oposm",
         }
     }
 
     /// The algorithm called `name`.
     pub fn parse(name: &str) -> Option<Algo> {
-        [Algo::Bc, Algo::SkillBc, Algo::Ldgc, Algo::Ldcp]
+        [Algo::Bc, Algo::SkillBc, Algo::Ldgc, Algo::Ldcp, Algo::Oposm]
             .into_iter()
             .find(|a| a.name() == name)
     }
@@ -110,6 +116,9 @@ pub struct RunConfig {
     /// LDCP's planner.
     #[serde(default)]
     pub ldcp: LdcpConfig,
+    /// OPOSM's planner (its execution settings are `skill_policy`'s).
+    #[serde(default)]
+    pub oposm: CemConfig,
 }
 
 /// The goal-conditioned prior's default: hindsight goals (see [`GoalKind`]).
@@ -139,6 +148,8 @@ pub struct UserConfig {
     pub sampling: PriorSampling,
     /// LDCP's planner.
     pub ldcp: LdcpConfig,
+    /// OPOSM's planner.
+    pub oposm: CemConfig,
 }
 
 impl Default for UserConfig {
@@ -151,6 +162,7 @@ impl Default for UserConfig {
             goal_prior: default_goal_prior(),
             sampling: PriorSampling::default(),
             ldcp: LdcpConfig::default(),
+            oposm: CemConfig::default(),
         }
     }
 }
@@ -185,6 +197,7 @@ impl RunConfig {
             mut goal_prior,
             sampling,
             ldcp,
+            oposm,
         } = user;
         if let Some(seed) = seed {
             vae.train.seed = seed;
@@ -205,6 +218,7 @@ impl RunConfig {
             goal_prior,
             sampling,
             ldcp,
+            oposm,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -225,6 +239,11 @@ impl RunConfig {
                 prior.validate()?;
                 self.sampling.validate(&Schedule::new(&prior.schedule)?)?;
                 self.ldcp.validate()
+            }
+            Algo::Oposm => {
+                self.vae.validate()?;
+                self.skill_policy.validate(self.vae.model.horizon)?;
+                self.oposm.validate()
             }
         }
     }
@@ -400,6 +419,17 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
             cfg.ldcp.clone(),
             cfg.skill_policy.clone(),
             goal,
+            obs_dim,
+            act_dim,
+            device,
+        )?),
+        Algo::Oposm => Box::new(OposmPolicy::new(
+            trained_vae(&cfg, run_dir)?,
+            OposmConfig {
+                cem: cfg.oposm.clone(),
+                execute: cfg.skill_policy.clone(),
+            },
+            goal.map(f64::from),
             obs_dim,
             act_dim,
             device,

@@ -12,6 +12,7 @@ pub mod eval;
 pub mod fsio;
 pub mod nn;
 pub mod pipeline;
+pub mod plot;
 pub mod policy;
 pub mod rng;
 pub mod run;

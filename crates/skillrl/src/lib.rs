@@ -13,6 +13,7 @@ pub mod fsio;
 pub mod nn;
 pub mod pipeline;
 pub mod plan;
+pub mod plot;
 pub mod policy;
 pub mod q;
 pub mod rng;

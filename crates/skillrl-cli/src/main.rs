@@ -43,6 +43,39 @@ enum Command {
     Eval(EvalArgs),
     /// List the registered tasks with their horizons and reference scores.
     Tasks,
+    /// Figures from a run directory, as PNG.
+    #[command(subcommand)]
+    Plot(PlotCommand),
+}
+
+#[derive(Subcommand)]
+enum PlotCommand {
+    /// The thesis' figure 4.3: PCA of the posterior latents at episode starts, with draws from the
+    /// diffusion prior and from the VAE's Gaussian prior at the same states.
+    Latents(LatentsArgs),
+    /// Training and validation loss of every stage.
+    Curves(CurvesArgs),
+}
+
+#[derive(Args)]
+struct LatentsArgs {
+    /// A run directory with a trained VAE and prior (`skillrl train ldcp`, or `train prior`).
+    run: PathBuf,
+    /// Output file [default: RUN/latents.png].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Episode starts to plot at most.
+    #[arg(long, default_value_t = 2000)]
+    max_states: usize,
+    /// Seed of the episode choice and of the prior draws.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct CurvesArgs {
+    /// A run directory.
+    run: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -227,6 +260,21 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Oposm(args)) => train(Algo::Oposm, args),
         Command::Train(TrainCommand::Prior(args)) => train_prior(args),
         Command::Eval(args) => eval(args),
+        Command::Plot(PlotCommand::Latents(args)) => {
+            let fig = skillrl::figures::latents(&args.run, args.max_states, args.seed)?;
+            let out = args.out.unwrap_or_else(|| args.run.join("latents.png"));
+            fig.save(&out)?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::Plot(PlotCommand::Curves(args)) => {
+            for (stage, chart) in skillrl::figures::learning_curves(&args.run)? {
+                let out = args.run.join(format!("curves-{stage}.png"));
+                chart.save(&out)?;
+                println!("wrote {}", out.display());
+            }
+            Ok(())
+        }
         Command::Tasks => {
             println!(
                 "{:<30} {:>6} {:>12} {:>12} {:>10}",

@@ -123,3 +123,41 @@ fn bad_input_names_the_problem_and_the_fix() {
     let err = fails(d, &["train", "vae", "--dataset", "u.hdf5", "--config", "bad.toml"]);
     assert!(err.contains("bad.toml") && err.contains("unknown field `bogus`"), "{err}");
 }
+
+/// A tiny LDCP run, a goal prior added to it, every skill policy evaluated from it, and both
+/// figures drawn.
+#[test]
+fn diffusion_pipeline_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(d, &["data", "gen", "maze2d-umaze-v1", "--samples", "3000", "--out", "u.hdf5"]);
+    let tiny = "[vae.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vae.train]\nbatch_size = 8\n\
+                [prior]\nstride = 4\n[prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[prior.train]\nbatch_size = 16\n\
+                [goal_prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[goal_prior.train]\nbatch_size = 16\n\
+                [skill_policy]\nreplan_every = 4\n[sampling]\nsamples = 3\n[oposm]\npopulation = 8\niterations = 2\ndepth = 2\n";
+    std::fs::write(d.join("tiny.toml"), tiny).unwrap();
+    let base = ["--dataset", "u.hdf5", "--config", "tiny.toml", "--out", "run"];
+    ok(d, &[&["train", "ldcp"][..], &base, &["--steps", "4", "--prior-steps", "4"]].concat());
+    let err = fails(d, &["eval", "--policy", "ldgc:run", "--episodes", "1"]);
+    assert!(err.contains("goal-prior") && err.contains("skillrl train"), "{err}");
+    let out = ok(d, &["train", "prior", "--vae", "run", "--goal", "hindsight", "--steps", "3"]);
+    assert!(out.contains("--policy ldgc:run"), "{out}");
+    for policy in ["run", "ldgc:run", "skill-bc:run", "oposm:run"] {
+        let report: serde_json::Value =
+            serde_json::from_str(&ok(d, &["eval", "--policy", policy, "--episodes", "2", "--sampler", "dpm", "--steps", "4", "--json"])).unwrap();
+        assert_eq!(report["episodes"], 2, "{policy}: {report}");
+    }
+    let err = fails(d, &["eval", "--policy", "run", "--sampler", "ddim", "--steps", "1000"]);
+    assert!(err.contains("steps") && err.contains("1000"), "{err}");
+    let err = fails(d, &["eval", "--policy", "dqn:run"]);
+    assert!(err.contains("unknown algorithm `dqn`"), "{err}");
+    // A stage's config is fixed once it has started: another model needs another directory.
+    std::fs::write(d.join("wider.toml"), "[model]\nembed = 32\n").unwrap();
+    let err = fails(d, &["train", "prior", "--vae", "run", "--config", "wider.toml"]);
+    assert!(err.contains("another config") && err.contains("delete"), "{err}");
+    ok(d, &["plot", "latents", "run"]);
+    ok(d, &["plot", "curves", "run"]);
+    for png in ["latents.png", "curves-vae.png", "curves-prior.png"] {
+        assert!(std::fs::read(d.join("run").join(png)).unwrap().starts_with(b"\x89PNG"), "{png}");
+    }
+}

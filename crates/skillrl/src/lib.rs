@@ -9,6 +9,7 @@ pub mod diffusion;
 pub mod env;
 pub mod error;
 pub mod eval;
+pub mod figures;
 pub mod fsio;
 pub mod nn;
 pub mod pipeline;

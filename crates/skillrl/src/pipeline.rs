@@ -12,7 +12,7 @@ use crate::diffusion::{LatentPrior, PriorSampling};
 use crate::env::Task;
 use crate::env::maze2d::Profile;
 use crate::error::{Error, Result};
-use crate::nn;
+use crate::nn::{self, Module};
 use crate::policy::bc::{BcStageConfig, train_bc};
 use crate::policy::ldcp::{LdcpConfig, LdcpPolicy};
 use crate::policy::ldgc::LdgcPolicy;
@@ -21,7 +21,7 @@ use crate::policy::{BcPolicy, OposmConfig, OposmPolicy, Policy, SkillBcPolicy, S
 use crate::run::RunDir;
 use crate::skill::SkillVae;
 use crate::skill::train::{VaeStageConfig, train_vae};
-use crate::train::{Progress, files};
+use crate::train::{Progress, TrainConfig, files};
 
 /// The algorithms a run can train.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -318,7 +318,15 @@ pub fn train_prior_stage(
         stage::GOAL_PRIOR
     };
     if *cfg.prior_config(name) != prior {
-        if crate::train::read_state(&run_dir.join(name))?.is_some() {
+        // More (or fewer) steps continue the same stage; anything else would be another model.
+        let same_but_steps = PriorStageConfig {
+            train: TrainConfig {
+                steps: cfg.prior_config(name).train.steps,
+                ..prior.train.clone()
+            },
+            ..prior.clone()
+        } == *cfg.prior_config(name);
+        if !same_but_steps && crate::train::read_state(&run_dir.join(name))?.is_some() {
             return Err(Error::config(
                 format!("{} already holds a `{name}` stage trained with another config", run_dir.display()),
                 format!(
@@ -359,18 +367,19 @@ fn stage_weights(run_dir: &Path, stage: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// The run's trained skill model.
-fn trained_vae(cfg: &RunConfig, run_dir: &Path) -> Result<SkillVae> {
+/// The run's trained skill model, frozen: its weights are untracked, so that inference builds no
+/// autodiff graph (which only a backward pass would free).
+pub fn trained_vae(cfg: &RunConfig, run_dir: &Path) -> Result<SkillVae> {
     let vae = SkillVae::new(&cfg.vae.model, cfg.obs_dim, cfg.act_dim, 0, &nn::device())?;
-    nn::load(vae, stage_weights(run_dir, "vae")?)
+    Ok(nn::load(vae, stage_weights(run_dir, "vae")?)?.no_grad())
 }
 
-/// The run's trained prior of stage `name`.
-fn trained_prior(cfg: &RunConfig, run_dir: &Path, name: &str) -> Result<LatentPrior> {
+/// The run's trained prior of stage `name`, frozen as [`trained_vae`].
+pub fn trained_prior(cfg: &RunConfig, run_dir: &Path, name: &str) -> Result<LatentPrior> {
     let stage = cfg.prior_config(name);
     let net = stage.init(cfg.vae.model.z_dim, cfg.obs_dim, 0, &nn::device())?;
     Ok(LatentPrior::new(
-        nn::load(net, stage_weights(run_dir, name)?)?,
+        nn::load(net, stage_weights(run_dir, name)?)?.no_grad(),
         Schedule::new(&stage.schedule)?,
     ))
 }
@@ -393,7 +402,7 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
     let policy: Box<dyn Policy> = match cfg.algo {
         Algo::Bc => {
             let net = cfg.bc.init(obs_dim, act_dim, 0, &device)?;
-            Box::new(BcPolicy::new(nn::load(net, stage_weights(run_dir, "bc")?)?, obs_dim, device))
+            Box::new(BcPolicy::new(nn::load(net, stage_weights(run_dir, "bc")?)?.no_grad(), obs_dim, device))
         }
         Algo::SkillBc => Box::new(SkillBcPolicy::new(
             trained_vae(&cfg, run_dir)?,

@@ -344,6 +344,22 @@ fn ddim_step(schedule: &Schedule, t: usize, s: usize, eta: f64) -> Step {
     }
 }
 
+/// N(0, I) of `shape` whose rows are split into `rngs.len()` equal consecutive groups, group k
+/// drawn from `rngs[k]` alone.
+fn group_noise(rngs: &mut [Rng], shape: [usize; 2], device: &Device) -> Tensor<2> {
+    let [rows, z] = shape;
+    assert!(
+        !rngs.is_empty() && rows.is_multiple_of(rngs.len()),
+        "{} generators do not split {rows} latents",
+        rngs.len()
+    );
+    if rngs.len() == 1 {
+        return nn::standard_normal(&mut rngs[0], shape, device);
+    }
+    let per = rows / rngs.len();
+    Tensor::cat(rngs.iter_mut().map(|r| nn::standard_normal(r, [per, z], device)).collect(), 0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -539,20 +555,4 @@ mod tests {
         assert_eq!(cfg.extra_steps, 5);
         assert!(toml::from_str::<SamplerConfig>("sampler = \"ddim\"\n").is_err());
     }
-}
-
-/// N(0, I) of `shape` whose rows are split into `rngs.len()` equal consecutive groups, group k
-/// drawn from `rngs[k]` alone.
-fn group_noise(rngs: &mut [Rng], shape: [usize; 2], device: &Device) -> Tensor<2> {
-    let [rows, z] = shape;
-    assert!(
-        !rngs.is_empty() && rows.is_multiple_of(rngs.len()),
-        "{} generators do not split {rows} latents",
-        rngs.len()
-    );
-    if rngs.len() == 1 {
-        return nn::standard_normal(&mut rngs[0], shape, device);
-    }
-    let per = rows / rngs.len();
-    Tensor::cat(rngs.iter_mut().map(|r| nn::standard_normal(r, [per, z], device)).collect(), 0)
 }

@@ -17,7 +17,7 @@ use super::schedule::{Schedule, ScheduleConfig};
 use super::{Denoiser, DenoiserConfig};
 use crate::data::{ChunkSpec, Chunks, Dataset, GoalSource, HindsightGoal};
 use crate::error::{Error, Result};
-use crate::nn::{self, Device};
+use crate::nn::{self, Device, Module};
 use crate::rng::{self, Rng, tag};
 use crate::skill::SkillVae;
 use crate::skill::train::VaeObjective;
@@ -109,7 +109,7 @@ impl PriorStageConfig {
                 "use e.g. 0.1 (0 disables classifier-free guidance)",
             ));
         }
-        if !(self.min_snr_gamma > 0.0) {
+        if !(self.min_snr_gamma.is_finite() && self.min_snr_gamma > 0.0) {
             return Err(Error::config(
                 format!("prior `min_snr_gamma` = {} must be positive", self.min_snr_gamma),
                 "use 5 (the reference)",
@@ -183,21 +183,24 @@ impl LatentPairs {
         self.means.is_empty()
     }
 
-    /// Encodes every chunk with `vae`'s posterior, 256 chunks per forward pass.
-    pub fn encode(vae: &SkillVae, chunks: &Chunks<'_>, device: &Device) -> LatentPairs {
+    /// Encodes chunks `idx` with `vae`'s posterior, 256 chunks per forward pass; pair k is chunk
+    /// `idx[k]`.
+    pub fn encode(vae: &SkillVae, chunks: &Chunks<'_>, idx: &[usize], device: &Device) -> LatentPairs {
+        // Untracked weights: with tracked ones every pass would add to an autodiff graph that no
+        // backward pass ever frees (0.6 GB/s on maze2d).
+        let vae = vae.clone().no_grad();
         let z_dim = vae.z_dim();
         let objective = VaeObjective::new(chunks, z_dim, device.clone());
         let (mut means, mut stds) = (Vec::new(), Vec::new());
-        let all: Vec<usize> = (0..chunks.len()).collect();
-        for idx in all.chunks(256) {
-            let (states, actions) = objective.tensors(idx);
+        for batch in idx.chunks(256) {
+            let (states, actions) = objective.tensors(batch);
             let h = chunks.horizon();
             let posterior = vae.encoder.forward(states.narrow(1, 0, h), actions);
             means.extend(nn::to_vec(posterior.mean));
             stds.extend(nn::to_vec(posterior.std));
         }
-        let mut conditions = Vec::with_capacity(chunks.len() * (chunks.obs_dim() + chunks.goal_dim()));
-        for i in 0..chunks.len() {
+        let mut conditions = Vec::with_capacity(idx.len() * (chunks.obs_dim() + chunks.goal_dim()));
+        for &i in idx {
             conditions.extend_from_slice(chunks.first_state(i));
             if let Some(g) = chunks.goal(i) {
                 conditions.extend_from_slice(g);
@@ -290,7 +293,8 @@ pub fn train_prior(
     let chunks = Chunks::new(dataset, &cfg.chunk_spec(vae.horizon()))?;
     let (train_idx, val_idx) = chunks.split(cfg.val_fraction, rng::derive(cfg.train.seed, tag::SPLIT))?;
     let device = nn::device();
-    let pairs = LatentPairs::encode(vae, &chunks, &device);
+    let all: Vec<usize> = (0..chunks.len()).collect();
+    let pairs = LatentPairs::encode(vae, &chunks, &all, &device);
     let model = cfg.init(vae.z_dim(), dataset.obs_dim(), rng::derive(cfg.train.seed, tag::INIT), &device)?;
     let objective = PriorObjective::new(&pairs, cfg, device)?;
     train::train(&objective, model, &train_idx, &val_idx, &cfg.train, dir, progress)

@@ -1,0 +1,85 @@
+//! The diffusion prior at decision-time shapes: 100 states (episodes) × 50 latents, z = 16,
+//! maze2d's 4-dim state, the reference's denoiser widths.
+//!
+//! - `denoiser_forward`: one network evaluation for all 5000 latents, through the shared
+//!   condition/time terms vs the plain per-sample call on repeated rows (what the reference does);
+//! - `prior_sample`: a whole draw of the 5000 latents with the reference's DDPM (100 steps + 5
+//!   extra), DDIM with 10 steps and DPM-Solver++(2M) with 10 steps. Latents/s = 5000 / time.
+
+use std::hint::black_box;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use skillrl::diffusion::{
+    Bound, DenoiserConfig, LatentPrior, SamplerConfig, SamplerKind, Schedule, ScheduleConfig, X0Predictor,
+};
+use skillrl::nn::{self, Module, Tensor};
+use skillrl::rng;
+
+const STATES: usize = 100;
+const SAMPLES: usize = 50;
+const Z: usize = 16;
+const S: usize = 4;
+
+fn denoiser_forward(c: &mut Criterion) {
+    let device = nn::device();
+    let net = nn::init_seeded(&device, 0, |d| DenoiserConfig::default().init(Z, S, d).unwrap()).no_grad();
+    let mut r = rng::seeded(1);
+    let states = nn::standard_normal::<2>(&mut r, [STATES, S], &device);
+    let z = nn::standard_normal::<2>(&mut r, [STATES * SAMPLES, Z], &device);
+    let mut group = c.benchmark_group("denoiser_forward_100x50");
+    group.sample_size(20);
+    group.bench_function("shared_conditioning", |b| {
+        b.iter(|| {
+            let bound = Bound::new(&net, states.clone());
+            black_box(nn::to_vec(bound.predict_x0(z.clone(), 50, true)))
+        })
+    });
+    let repeated = states.clone().unsqueeze_dim::<3>(1).repeat_dim(1, SAMPLES).reshape([STATES * SAMPLES, S]);
+    let t = Tensor::<1>::full([STATES * SAMPLES], 50.0, &device);
+    group.bench_function("per_sample", |b| {
+        b.iter(|| black_box(nn::to_vec(net.predict(z.clone(), repeated.clone(), t.clone(), None))))
+    });
+    group.finish();
+}
+
+fn prior_sample(c: &mut Criterion) {
+    let device = nn::device();
+    let net = nn::init_seeded(&device, 0, |d| DenoiserConfig::default().init(Z, S, d).unwrap()).no_grad();
+    let prior = LatentPrior::new(net, Schedule::new(&ScheduleConfig::default()).unwrap());
+    let states = nn::standard_normal::<2>(&mut rng::seeded(2), [STATES, S], &device);
+    let samplers = [
+        ("ddpm100_extra5", SamplerConfig::default()),
+        (
+            "ddim10",
+            SamplerConfig {
+                kind: SamplerKind::Ddim,
+                steps: Some(10),
+                extra_steps: 0,
+                ..SamplerConfig::default()
+            },
+        ),
+        (
+            "dpmpp2m10",
+            SamplerConfig {
+                kind: SamplerKind::DpmSolverPp2M,
+                steps: Some(10),
+                extra_steps: 0,
+                ..SamplerConfig::default()
+            },
+        ),
+    ];
+    let mut group = c.benchmark_group("prior_sample_100x50");
+    group.sample_size(10);
+    for (name, sampler) in samplers {
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let mut rngs: Vec<_> = (0..STATES as u64).map(rng::seeded).collect();
+                black_box(nn::to_vec(prior.sample(states.clone(), SAMPLES, &sampler, &mut rngs).unwrap()))
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, denoiser_forward, prior_sample);
+criterion_main!(benches);

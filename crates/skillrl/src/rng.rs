@@ -40,6 +40,8 @@ pub mod tag {
     pub const SPLIT: u64 = 0x7370_6c00;
     /// Draws from a diffusion prior at decision time.
     pub const PRIOR: u64 = 0x7072_6900;
+    /// End-of-epoch work of a training objective (VQSkills' dead-code re-seeding).
+    pub const EPOCH: u64 = 0x6570_6f00;
 }
 
 /// The seed for purpose `tag` of user seed `seed`.

@@ -8,6 +8,9 @@
 //!   the same weights as training N + M in one go.
 //! - **Validation** at the end of every epoch and at the last step, on a fixed prefix of the
 //!   validation set; the best weights by validation loss are kept beside the latest.
+//! - **End of epoch**: an objective may change the weights after each epoch's last step
+//!   ([`Objective::end_epoch`]; VQSkills re-seeds dead codes), before validation and the
+//!   checkpoint, so the saved weights are the changed ones and a resumed run sees them too.
 //! - **EMA** (optional): with `ema_decay` the loop keeps an exponential moving average of the
 //!   weights; validation and the best checkpoint then use the average, which is what a stage
 //!   deploys (the diffusion prior's usual practice).
@@ -92,6 +95,32 @@ pub trait Objective {
     /// The loss to minimise on `batch` (indices into the objective's samples), plus named terms
     /// to log; `rng` is this step's noise stream.
     fn loss(&self, model: &Self::Model, batch: &[usize], rng: &mut Rng) -> Losses;
+
+    /// Runs after the last step of every epoch (`epoch` counts from 0), before validation and the
+    /// checkpoint, and may change the weights: VQSkills re-seeds its dead codes here. Returns the
+    /// weights to go on with and metrics to log (a row with `"split": "epoch"` when not empty).
+    /// `train_idx` is the training set and `rng` the epoch's own stream.
+    ///
+    /// Exact resume holds if the result depends only on the weights, `epoch`, the objective's data
+    /// and `rng` (no state carried between calls: a resumed run starts with no memory of the
+    /// epoch it resumes in), and the weights keep every parameter's id (change values with
+    /// [`Param::map`](crate::nn::Param::map)), so that the optimizer's moments stay attached.
+    /// The default changes nothing.
+    fn end_epoch(&self, model: Self::Model, epoch: u64, train_idx: &[usize], rng: &mut Rng) -> Result<EpochEnd<Self::Model>> {
+        let _ = (epoch, train_idx, rng);
+        Ok(EpochEnd {
+            model,
+            metrics: Vec::new(),
+        })
+    }
+}
+
+/// What [`Objective::end_epoch`] hands back.
+pub struct EpochEnd<M> {
+    /// The weights to go on with.
+    pub model: M,
+    /// Values to log, e.g. `("codes_used", 7.0)`.
+    pub metrics: Vec<(&'static str, f64)>,
 }
 
 /// A loss and the terms it is made of.
@@ -196,6 +225,7 @@ pub fn train<O: Objective>(
     let steps_per_epoch = cfg.steps_per_epoch.unwrap_or((train_idx.len() / batch) as u64).max(1);
     let shuffle_seed = rng::derive(cfg.seed, rng::tag::SHUFFLE);
     let noise_seed = rng::derive(cfg.seed, rng::tag::NOISE);
+    let epoch_seed = rng::derive(cfg.seed, rng::tag::EPOCH);
     let mut order: Vec<usize> = Vec::new();
     let mut order_epoch = u64::MAX;
     let mut last_val = state.best_val;
@@ -248,6 +278,18 @@ pub fn train<O: Objective>(
         }
         let epoch_end = state.step.is_multiple_of(steps_per_epoch);
         let last = state.step == cfg.steps;
+        if epoch_end {
+            let epoch = state.step / steps_per_epoch - 1;
+            let end = objective.end_epoch(model, epoch, train_idx, &mut rng::stream(epoch_seed, epoch))?;
+            model = end.model;
+            if !end.metrics.is_empty() {
+                let mut row = serde_json::json!({ "step": state.step, "split": "epoch", "epoch": epoch });
+                for (name, v) in end.metrics {
+                    row[name] = serde_json::json!(v);
+                }
+                metrics.append(&row)?;
+            }
+        }
         if (epoch_end || last) && !val_idx.is_empty() {
             let deployed = ema.as_ref().map_or(&model, Ema::module);
             let val = validate(objective, deployed, val_idx, batch, cfg.val_batches, noise_seed);

@@ -8,7 +8,7 @@ use super::skill_bc::{Decode, SkillPolicyConfig};
 use crate::error::Result;
 use crate::nn::{self, Device, Tensor};
 use crate::rng::{self, Rng};
-use crate::skill::SkillVae;
+use crate::skill::{PolicyDecoder, SkillVae};
 
 /// The per-episode state of a skill policy between replanning steps.
 pub(crate) struct LatentLoop {
@@ -51,6 +51,18 @@ impl LatentLoop {
         actions: &mut [f64],
         choose: impl FnOnce(Tensor<2>) -> Result<Tensor<2>>,
     ) -> Result<()> {
+        self.act_with(&vae.decoder, obs, actions, choose)
+    }
+
+    /// [`act`](Self::act) with `decoder` alone, for skill models other than [`SkillVae`]
+    /// (VQSkills' latents are its codes, concatenated).
+    pub(crate) fn act_with(
+        &mut self,
+        decoder: &PolicyDecoder,
+        obs: &[f64],
+        actions: &mut [f64],
+        choose: impl FnOnce(Tensor<2>) -> Result<Tensor<2>>,
+    ) -> Result<()> {
         let n = obs.len() / self.obs_dim;
         let states = nn::tensor_from(&obs.iter().map(|&v| v as f32).collect::<Vec<_>>(), [n, self.obs_dim], &self.device);
         let z = match &self.z {
@@ -69,7 +81,7 @@ impl LatentLoop {
                 .collect(),
         };
         let noise = nn::tensor_from(&noise, [n, self.act_dim], &self.device);
-        let a = nn::to_vec(vae.decoder.sample(states, z, noise));
+        let a = nn::to_vec(decoder.sample(states, z, noise));
         for (dst, src) in actions.iter_mut().zip(a) {
             *dst = f64::from(src);
         }

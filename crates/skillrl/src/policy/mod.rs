@@ -13,12 +13,14 @@ pub mod ldgc;
 pub mod oposm;
 mod random;
 pub mod skill_bc;
+pub mod vq_plan;
 
 pub use bc::BcPolicy;
 pub use expert::ExpertPolicy;
 pub use oposm::{OposmConfig, OposmPolicy};
 pub use random::RandomPolicy;
 pub use skill_bc::{Decode, SkillBcPolicy, SkillPolicyConfig};
+pub use vq_plan::{VqCemConfig, VqCemPolicy, VqSearchConfig, VqSearchPolicy};
 
 use crate::error::Result;
 

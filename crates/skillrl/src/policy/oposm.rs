@@ -27,7 +27,7 @@ use crate::skill::{SkillVae, WorldModel};
 
 /// The stream of an episode's seed that its CEM draws from; stream 0 is the action noise
 /// (as skill-BC's), so planning and acting never share numbers.
-const PLAN_STREAM: u64 = 1;
+pub(crate) const PLAN_STREAM: u64 = 1;
 
 /// OPOSM's settings.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -64,6 +64,31 @@ pub fn rollout(vae: &SkillVae, start: Tensor<2>, eps: Tensor<3>) -> Result<Rollo
     Ok(roll(vae, world_model(vae)?, start, eps))
 }
 
+/// The mean rollout of plans `[B, L, P]` from `start` `[B, S]`: plan step i becomes the skill
+/// z_i = `latent(s_{i−1}, plan_i)` (`[B, P]` to `[B, Z]`) and s_i = E[p_ψ(· | s_{i−1}, z_i)].
+/// Every skill planner's rollout: OPOSM's whitening, VQSkills' whitening and snapping, and the
+/// identity for plans that are latents already.
+pub(crate) fn roll_with(
+    wm: &WorldModel,
+    start: Tensor<2>,
+    plans: Tensor<3>,
+    mut latent: impl FnMut(Tensor<2>, Tensor<2>) -> Tensor<2>,
+) -> Rollout {
+    let [b, depth, width] = plans.dims();
+    let mut state = start;
+    let (mut latents, mut states) = (Vec::with_capacity(depth), Vec::with_capacity(depth));
+    for i in 0..depth {
+        let z = latent(state.clone(), plans.clone().narrow(1, i, 1).reshape([b, width]));
+        state = wm.forward(state, z.clone()).mean;
+        latents.push(z);
+        states.push(state.clone());
+    }
+    Rollout {
+        latents: Tensor::stack(latents, 1),
+        states: Tensor::stack(states, 1),
+    }
+}
+
 /// The thesis' maze cost of predicted states `[B, L, S]`: min over i of ‖s_i[0..2] − goal‖, `[B]`.
 pub fn goal_cost(states: Tensor<3>, goal: [f32; 2]) -> Tensor<1> {
     let [b, depth, _] = states.dims();
@@ -86,17 +111,11 @@ impl OposmPolicy {
     pub fn new(vae: SkillVae, cfg: OposmConfig, goal: [f64; 2], obs_dim: usize, act_dim: usize, device: Device) -> Result<Self> {
         cfg.validate(vae.horizon())?;
         world_model(&vae)?;
-        if obs_dim < 2 {
-            return Err(Error::config(
-                format!("OPOSM's goal cost reads xy from the first two observation dimensions, but obs_dim is {obs_dim}"),
-                "use a maze task, whose observations start with the position",
-            ));
-        }
         // SkillVae keeps its latent size private; the prior's output width is it.
         let z_dim = vae.z_dim();
         Ok(OposmPolicy {
             planner: Cem::new(cfg.cem, z_dim)?,
-            goal: goal.map(|g| g as f32),
+            goal: xy_goal("OPOSM", goal, obs_dim)?,
             exec: LatentLoop::new(cfg.execute, obs_dim, act_dim, device),
             vae,
         })
@@ -141,40 +160,51 @@ fn world_model(vae: &SkillVae) -> Result<&WorldModel> {
     })
 }
 
+/// `goal` for [`goal_cost`], if observations start with a position (`who` names the planner).
+pub(crate) fn xy_goal(who: &str, goal: [f64; 2], obs_dim: usize) -> Result<[f32; 2]> {
+    if obs_dim < 2 {
+        return Err(Error::config(
+            format!("{who}'s goal cost reads xy from the first two observation dimensions, but obs_dim is {obs_dim}"),
+            "use a maze task, whose observations start with the position",
+        ));
+    }
+    Ok(goal.map(|g| g as f32))
+}
+
 /// [`rollout`] with the world model in hand.
 fn roll(vae: &SkillVae, wm: &WorldModel, start: Tensor<2>, eps: Tensor<3>) -> Rollout {
-    let [b, depth, z_dim] = eps.dims();
-    let mut state = start;
-    let (mut latents, mut states) = (Vec::with_capacity(depth), Vec::with_capacity(depth));
-    for i in 0..depth {
-        let z = vae.prior(state.clone()).rsample(eps.clone().narrow(1, i, 1).reshape([b, z_dim]));
-        state = wm.forward(state, z.clone()).mean;
-        latents.push(z);
-        states.push(state.clone());
-    }
-    Rollout {
-        latents: Tensor::stack(latents, 1),
-        states: Tensor::stack(states, 1),
-    }
+    roll_with(wm, start, eps, |state, eps| vae.prior(state).rsample(eps))
 }
 
 /// One CEM search per row of `states`, every candidate of every row costed in one rollout.
 fn plan(vae: &SkillVae, planner: &mut Cem, goal: [f32; 2], states: Tensor<2>) -> Result<Plan> {
+    let wm = world_model(vae)?;
+    plan_towards("OPOSM", planner, goal, states, |start, eps| roll(vae, wm, start, eps).states)
+}
+
+/// One CEM search per row of `states` towards `goal` (`who` names the planner in errors):
+/// `rollout(start, plans)` predicts the states `[B, L, S]` of plans `[B, L, dim]` from `start`
+/// `[B, S]`, and is called once per CEM iteration with every candidate of every row.
+pub(crate) fn plan_towards(
+    who: &str,
+    planner: &mut Cem,
+    goal: [f32; 2],
+    states: Tensor<2>,
+    mut rollout: impl FnMut(Tensor<2>, Tensor<3>) -> Tensor<3>,
+) -> Result<Plan> {
     let [n, s] = states.dims();
     if planner.problems() != n {
         return Err(Error::config(
-            format!("OPOSM was reset for {} episodes but got {n} states", planner.problems()),
+            format!("{who} was reset for {} episodes but got {n} states", planner.problems()),
             "call `reset` with one seed per episode before acting",
         ));
     }
-    let wm = world_model(vae)?;
-    let (pop, depth, z_dim) = (planner.config().population, planner.config().depth, planner.dim());
+    let (pop, depth, dim) = (planner.config().population, planner.config().depth, planner.dim());
     let device = states.device();
     // Candidate c of problem p is row p·pop + c, the planner's layout.
     let start = states.unsqueeze_dim::<3>(1).expand([n, pop, s]).reshape([n * pop, s]);
     Ok(planner.plan(|candidates, costs| {
-        let eps = nn::tensor_from(candidates, [n * pop, depth, z_dim], &device);
-        let predicted = roll(vae, wm, start.clone(), eps).states;
-        costs.copy_from_slice(&nn::to_vec(goal_cost(predicted, goal)));
+        let plans = nn::tensor_from(candidates, [n * pop, depth, dim], &device);
+        costs.copy_from_slice(&nn::to_vec(goal_cost(rollout(start.clone(), plans), goal)));
     }))
 }

@@ -44,50 +44,55 @@ impl VaeStageConfig {
     pub fn validate(&self) -> Result<()> {
         self.model.validate()?;
         self.train.validate()?;
-        if !(0.0..1.0).contains(&self.val_fraction) {
-            return Err(Error::config(
-                format!("`val_fraction` = {} is outside [0, 1)", self.val_fraction),
-                "use e.g. 0.2",
-            ));
-        }
-        ChunkSpec {
-            stride: self.stride,
-            ..ChunkSpec::new(self.model.horizon)
-        }
-        .validate()
+        validate_chunking(self.model.horizon, self.stride, self.val_fraction)
     }
 
     /// The chunks the VAE trains on: no terminal windows, whose outcome state is a placeholder.
     pub fn chunk_spec(&self) -> ChunkSpec {
-        ChunkSpec {
-            stride: self.stride,
-            terminal_windows: false,
-            ..ChunkSpec::new(self.model.horizon)
-        }
+        skill_chunks(self.model.horizon, self.stride)
     }
 }
 
-/// The VAE loss on batches of chunks.
-pub struct VaeObjective<'a> {
+/// The chunks a skill model of `horizon` trains on, one every `stride` rows: no terminal
+/// windows, whose outcome state is a placeholder.
+pub(crate) fn skill_chunks(horizon: usize, stride: usize) -> ChunkSpec {
+    ChunkSpec {
+        stride,
+        terminal_windows: false,
+        ..ChunkSpec::new(horizon)
+    }
+}
+
+/// A skill stage's `val_fraction` in [0, 1) and its chunking valid.
+pub(crate) fn validate_chunking(horizon: usize, stride: usize, val_fraction: f64) -> Result<()> {
+    if !(0.0..1.0).contains(&val_fraction) {
+        return Err(Error::config(
+            format!("`val_fraction` = {val_fraction} is outside [0, 1)"),
+            "use e.g. 0.2",
+        ));
+    }
+    skill_chunks(horizon, stride).validate()
+}
+
+/// Batches of chunks as tensors, gathered through one reused host buffer.
+pub struct ChunkTensors<'a> {
     chunks: &'a Chunks<'a>,
     device: Device,
-    z_dim: usize,
     batch: RefCell<ChunkBatch>,
 }
 
-impl<'a> VaeObjective<'a> {
-    /// The objective over `chunks`, computing on `device`.
-    pub fn new(chunks: &'a Chunks<'a>, z_dim: usize, device: Device) -> Self {
-        VaeObjective {
+impl<'a> ChunkTensors<'a> {
+    /// Batches of `chunks` on `device`.
+    pub fn new(chunks: &'a Chunks<'a>, device: Device) -> Self {
+        ChunkTensors {
             chunks,
             device,
-            z_dim,
             batch: RefCell::new(ChunkBatch::default()),
         }
     }
 
     /// States `[B, H+1, S]` and actions `[B, H, A]` of chunks `idx`.
-    pub fn tensors(&self, idx: &[usize]) -> (Tensor<3>, Tensor<3>) {
+    pub fn get(&self, idx: &[usize]) -> (Tensor<3>, Tensor<3>) {
         let mut batch = self.batch.borrow_mut();
         self.chunks.gather(idx, &mut batch);
         let (b, h, s, a) = (batch.size, batch.horizon, batch.obs_dim, batch.act_dim);
@@ -96,6 +101,32 @@ impl<'a> VaeObjective<'a> {
             nn::tensor_from(&batch.actions, [b, h, a], &self.device),
         )
     }
+
+    /// The device the tensors are made on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+}
+
+/// The VAE loss on batches of chunks.
+pub struct VaeObjective<'a> {
+    data: ChunkTensors<'a>,
+    z_dim: usize,
+}
+
+impl<'a> VaeObjective<'a> {
+    /// The objective over `chunks`, computing on `device`.
+    pub fn new(chunks: &'a Chunks<'a>, z_dim: usize, device: Device) -> Self {
+        VaeObjective {
+            data: ChunkTensors::new(chunks, device),
+            z_dim,
+        }
+    }
+
+    /// States `[B, H+1, S]` and actions `[B, H, A]` of chunks `idx`.
+    pub fn tensors(&self, idx: &[usize]) -> (Tensor<3>, Tensor<3>) {
+        self.data.get(idx)
+    }
 }
 
 impl Objective for VaeObjective<'_> {
@@ -103,7 +134,7 @@ impl Objective for VaeObjective<'_> {
 
     fn loss(&self, model: &SkillVae, batch: &[usize], rng: &mut Rng) -> Losses {
         let (states, actions) = self.tensors(batch);
-        let eps = nn::standard_normal(rng, [batch.len(), self.z_dim], &self.device);
+        let eps = nn::standard_normal(rng, [batch.len(), self.z_dim], self.data.device());
         let l = model.loss(states, actions, eps);
         Losses {
             total: l.total,

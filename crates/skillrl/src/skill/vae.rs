@@ -121,22 +121,47 @@ impl SkillVaeConfig {
     }
 }
 
-/// q_φ(z | s_{t..t+H−1}, a_{t..t+H−1}).
+/// The trajectory encoder: a per-step state embedding, concatenated with the raw action, through
+/// a stacked bidirectional GRU, pooled over time, then a head on the pooled vector. With the
+/// default head it is the β-VAE's posterior q_φ(z | s_{t..t+H−1}, a_{t..t+H−1}); VQSkills puts a
+/// plain [`Mlp`] there for its deterministic z_e (the same stack, reference-spec.md §7.3).
 #[derive(Module, Debug)]
-pub struct Encoder {
+pub struct Encoder<H: Module = GaussianHead> {
     embed: Mlp,
     gru: Gru,
-    head: GaussianHead,
+    head: H,
     #[module(skip)]
     pooling: Pooling,
 }
 
-impl Encoder {
-    /// The posterior for states `[B, H, S]` and actions `[B, H, A]`.
-    pub fn forward(&self, states: Tensor<3>, actions: Tensor<3>) -> DiagGaussian<2> {
+impl<H: Module> Encoder<H> {
+    /// An encoder of `obs_dim` states and `act_dim` actions whose embedding and GRU are `hidden`
+    /// wide; `head(width)` builds the head on the pooled vector of `width` features.
+    pub(crate) fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: usize,
+        layers: usize,
+        pooling: Pooling,
+        device: &nn::Device,
+        head: impl FnOnce(usize) -> Result<H>,
+    ) -> Result<Self> {
+        let gru = GruConfig::new(hidden + act_dim, hidden, layers, true);
+        let embed = MlpConfig::new(obs_dim, vec![hidden], hidden).init(device)?;
+        let head = head(gru.output_size())?;
+        Ok(Encoder {
+            embed,
+            head,
+            gru: gru.init(device)?,
+            pooling,
+        })
+    }
+
+    /// The pooled GRU features of states `[B, H, S]` and actions `[B, H, A]`: `[B, width]`.
+    fn pooled(&self, states: Tensor<3>, actions: Tensor<3>) -> Tensor<2> {
         let embedded = activation::relu(self.embed.forward(states));
         let (outputs, hidden) = self.gru.forward(Tensor::cat(vec![embedded, actions], 2), None);
-        let pooled = match self.pooling {
+        match self.pooling {
             Pooling::LastStep => {
                 let [b, t, w] = outputs.dims();
                 outputs.narrow(1, t - 1, 1).reshape([b, w])
@@ -147,8 +172,21 @@ impl Encoder {
                 let dirs = self.gru.directions();
                 hidden.narrow(0, ld - dirs, dirs).swap_dims(0, 1).reshape([b, dirs * h])
             }
-        };
-        self.head.forward(pooled)
+        }
+    }
+}
+
+impl Encoder {
+    /// The posterior for states `[B, H, S]` and actions `[B, H, A]`.
+    pub fn forward(&self, states: Tensor<3>, actions: Tensor<3>) -> DiagGaussian<2> {
+        self.head.forward(self.pooled(states, actions))
+    }
+}
+
+impl Encoder<Mlp> {
+    /// The deterministic latent for states `[B, H, S]` and actions `[B, H, A]`: `[B, output]`.
+    pub fn forward(&self, states: Tensor<3>, actions: Tensor<3>) -> Tensor<2> {
+        self.head.forward(self.pooled(states, actions))
     }
 }
 
@@ -162,21 +200,31 @@ pub struct PolicyDecoder {
 }
 
 impl PolicyDecoder {
-    fn new(cfg: &SkillVaeConfig, obs_dim: usize, act_dim: usize, device: &nn::Device) -> Result<Self> {
+    /// A `kind` decoder of `obs_dim` states and `z_dim` latents into `act_dim` actions, every
+    /// block `hidden` wide with σ floored at `min_std`.
+    pub(crate) fn new(
+        kind: DecoderKind,
+        obs_dim: usize,
+        act_dim: usize,
+        z_dim: usize,
+        hidden: usize,
+        min_std: f64,
+        device: &nn::Device,
+    ) -> Result<Self> {
         let block = |extra: usize, output: usize| {
             GaussianMlpConfig {
-                input: obs_dim + extra + cfg.z_dim,
-                hidden: cfg.hidden,
+                input: obs_dim + extra + z_dim,
+                hidden,
                 output,
-                min_std: cfg.min_std,
+                min_std,
             }
             .init(device)
         };
-        let blocks = match cfg.decoder {
+        let blocks = match kind {
             DecoderKind::Mlp => vec![block(0, act_dim)?],
             DecoderKind::Autoregressive => (0..act_dim).map(|i| block(i, 1)).collect::<Result<_>>()?,
         };
-        Ok(PolicyDecoder { blocks, kind: cfg.decoder })
+        Ok(PolicyDecoder { blocks, kind })
     }
 
     /// log π(a | s, z) summed over action dimensions, for `[..., S]`, `[..., A]`, `[..., Z]`: `[..., 1]`.
@@ -277,17 +325,13 @@ impl SkillVae {
 
     fn build(cfg: &SkillVaeConfig, obs_dim: usize, act_dim: usize, device: &nn::Device) -> Result<SkillVae> {
         let h = cfg.hidden;
-        let gru = GruConfig::new(h + act_dim, h, cfg.encoder_layers, true);
-        let encoder = Encoder {
-            embed: MlpConfig::new(obs_dim, vec![h], h).init(device)?,
-            head: GaussianHeadConfig {
+        let encoder = Encoder::new(obs_dim, act_dim, h, cfg.encoder_layers, cfg.pooling, device, |width| {
+            GaussianHeadConfig {
                 min_std: cfg.min_std,
-                ..GaussianHeadConfig::new(gru.output_size(), h, cfg.z_dim)
+                ..GaussianHeadConfig::new(width, h, cfg.z_dim)
             }
-            .init(device)?,
-            gru: gru.init(device)?,
-            pooling: cfg.pooling,
-        };
+            .init(device)
+        })?;
         let prior = cfg
             .conditional_prior
             .then(|| {
@@ -306,7 +350,7 @@ impl SkillVae {
             .transpose()?;
         Ok(SkillVae {
             encoder,
-            decoder: PolicyDecoder::new(cfg, obs_dim, act_dim, device)?,
+            decoder: PolicyDecoder::new(cfg.decoder, obs_dim, act_dim, cfg.z_dim, h, cfg.min_std, device)?,
             prior,
             world_model,
             beta: cfg.beta,

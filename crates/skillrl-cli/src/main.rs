@@ -98,6 +98,8 @@ enum TrainCommand {
     Ldcp(TrainArgs),
     /// OPOSM: the VAE (with its world model), planned with CEM at evaluation.
     Oposm(TrainArgs),
+    /// VQSkills: the VQ-VAE skill model (evaluates as `vq-cem`, or `vq-search:RUNDIR`).
+    Vq(TrainArgs),
     /// A diffusion prior on the latents of a run's trained VAE, added to that run.
     Prior(PriorArgs),
 }
@@ -182,7 +184,7 @@ struct EvalArgs {
     /// Policies, comma-separated: `expert` (D4RL's waypoint controller, fresh plan per episode),
     /// `random`, a run directory made by `skillrl train` (acting as its algorithm), or
     /// `ALGO:RUNDIR` to act as another algorithm the run's stages support (`skill-bc`, `ldgc`,
-    /// `ldcp`, `oposm`).
+    /// `ldcp`, `oposm`, `vq-cem`, `vq-search`).
     #[arg(long, value_delimiter = ',', default_value = "expert")]
     policy: Vec<String>,
     /// Diffusion sampler of LDGC/LDCP: ddpm, ddim or dpm (DPM-Solver++(2M)) [default: the run's].
@@ -258,6 +260,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Ldgc(args)) => train(Algo::Ldgc, args),
         Command::Train(TrainCommand::Ldcp(args)) => train(Algo::Ldcp, args),
         Command::Train(TrainCommand::Oposm(args)) => train(Algo::Oposm, args),
+        Command::Train(TrainCommand::Vq(args)) => train(Algo::VqCem, args),
         Command::Train(TrainCommand::Prior(args)) => train_prior(args),
         Command::Eval(args) => eval(args),
         Command::Plot(PlotCommand::Latents(args)) => {
@@ -389,6 +392,7 @@ fn train(algo: Algo, args: TrainArgs) -> Result<()> {
     if let Some(steps) = args.steps {
         cfg.vae.train.steps = steps;
         cfg.bc.train.steps = steps;
+        cfg.vq.train.steps = steps;
     }
     if let Some(steps) = args.prior_steps {
         cfg.prior.train.steps = steps;
@@ -472,8 +476,11 @@ fn make_policy(name: &str, args: &EvalArgs) -> Result<(Box<dyn Policy>, Task)> {
     let task = args.task.as_deref();
     let (algo, dir) = match name.split_once(':') {
         Some((algo, dir)) if !Path::new(name).exists() => {
-            let parsed = Algo::parse(algo)
-                .with_context(|| format!("unknown algorithm `{algo}` in `{name}`; fix: use bc, skill-bc, ldgc, ldcp or oposm before the colon"))?;
+            let parsed = Algo::parse(algo).with_context(|| {
+                format!(
+                    "unknown algorithm `{algo}` in `{name}`; fix: use bc, skill-bc, ldgc, ldcp, oposm, vq-cem or vq-search before the colon"
+                )
+            })?;
             (Some(parsed), dir)
         }
         _ => (None, name),

@@ -134,17 +134,35 @@ fn diffusion_pipeline_end_to_end() {
     let tiny = "[vae.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vae.train]\nbatch_size = 8\n\
                 [prior]\nstride = 4\n[prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[prior.train]\nbatch_size = 16\n\
                 [goal_prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[goal_prior.train]\nbatch_size = 16\n\
+                [vq.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vq.train]\nbatch_size = 8\n[vq_cem]\npopulation = 8\niterations = 2\ndepth = 2\n[vq_search]\nlimit = 100000\n\
                 [skill_policy]\nreplan_every = 4\n[sampling]\nsamples = 3\n[oposm]\npopulation = 8\niterations = 2\ndepth = 2\n";
     std::fs::write(d.join("tiny.toml"), tiny).unwrap();
     let base = ["--dataset", "u.hdf5", "--config", "tiny.toml", "--out", "run"];
-    ok(d, &[&["train", "ldcp"][..], &base, &["--steps", "4", "--prior-steps", "4"]].concat());
+    ok(
+        d,
+        &[&["train", "ldcp"][..], &base, &["--steps", "4", "--prior-steps", "4"]].concat(),
+    );
     let err = fails(d, &["eval", "--policy", "ldgc:run", "--episodes", "1"]);
     assert!(err.contains("goal-prior") && err.contains("skillrl train"), "{err}");
     let out = ok(d, &["train", "prior", "--vae", "run", "--goal", "hindsight", "--steps", "3"]);
     assert!(out.contains("--policy ldgc:run"), "{out}");
     for policy in ["run", "ldgc:run", "skill-bc:run", "oposm:run"] {
-        let report: serde_json::Value =
-            serde_json::from_str(&ok(d, &["eval", "--policy", policy, "--episodes", "2", "--sampler", "dpm", "--steps", "4", "--json"])).unwrap();
+        let report: serde_json::Value = serde_json::from_str(&ok(
+            d,
+            &[
+                "eval",
+                "--policy",
+                policy,
+                "--episodes",
+                "2",
+                "--sampler",
+                "dpm",
+                "--steps",
+                "4",
+                "--json",
+            ],
+        ))
+        .unwrap();
         assert_eq!(report["episodes"], 2, "{policy}: {report}");
     }
     let err = fails(d, &["eval", "--policy", "run", "--sampler", "ddim", "--steps", "1000"]);
@@ -155,6 +173,11 @@ fn diffusion_pipeline_end_to_end() {
     std::fs::write(d.join("wider.toml"), "[model]\nembed = 32\n").unwrap();
     let err = fails(d, &["train", "prior", "--vae", "run", "--config", "wider.toml"]);
     assert!(err.contains("another config") && err.contains("delete"), "{err}");
+    ok(d, &[&["train", "vq"][..], &base[..4], &["--out", "vq", "--steps", "3"]].concat());
+    for policy in ["vq", "vq-search:vq"] {
+        let report: serde_json::Value = serde_json::from_str(&ok(d, &["eval", "--policy", policy, "--episodes", "2", "--json"])).unwrap();
+        assert_eq!(report["episodes"], 2, "{policy}: {report}");
+    }
     ok(d, &["plot", "latents", "run"]);
     ok(d, &["plot", "curves", "run"]);
     for png in ["latents.png", "curves-vae.png", "curves-prior.png"] {

@@ -9,9 +9,7 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use skillrl::diffusion::{
-    Bound, DenoiserConfig, LatentPrior, SamplerConfig, SamplerKind, Schedule, ScheduleConfig, X0Predictor,
-};
+use skillrl::diffusion::{Bound, DenoiserConfig, LatentPrior, SamplerConfig, SamplerKind, Schedule, ScheduleConfig, X0Predictor};
 use skillrl::nn::{self, Module, Tensor};
 use skillrl::rng;
 
@@ -34,7 +32,11 @@ fn denoiser_forward(c: &mut Criterion) {
             black_box(nn::to_vec(bound.predict_x0(z.clone(), 50, true)))
         })
     });
-    let repeated = states.clone().unsqueeze_dim::<3>(1).repeat_dim(1, SAMPLES).reshape([STATES * SAMPLES, S]);
+    let repeated = states
+        .clone()
+        .unsqueeze_dim::<3>(1)
+        .repeat_dim(1, SAMPLES)
+        .reshape([STATES * SAMPLES, S]);
     let t = Tensor::<1>::full([STATES * SAMPLES], 50.0, &device);
     group.bench_function("per_sample", |b| {
         b.iter(|| black_box(nn::to_vec(net.predict(z.clone(), repeated.clone(), t.clone(), None))))

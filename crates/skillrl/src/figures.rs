@@ -42,7 +42,11 @@ pub fn latents(run_dir: &Path, max_states: usize, seed: u64) -> Result<Scatter> 
     if starts.len() < 3 {
         return Err(Error::dataset(
             &cfg.dataset,
-            format!("only {} episodes are long enough for an H = {} skill", starts.len(), cfg.vae.model.horizon),
+            format!(
+                "only {} episodes are long enough for an H = {} skill",
+                starts.len(),
+                cfg.vae.model.horizon
+            ),
             "use a dataset with more episodes",
         ));
     }
@@ -54,7 +58,9 @@ pub fn latents(run_dir: &Path, max_states: usize, seed: u64) -> Result<Scatter> 
 
     let mut rngs: Vec<rng::Rng> = (0..n as u64).map(|k| rng::stream(seed, k)).collect();
     let diffusion = nn::to_vec(prior.sample(states.clone(), 1, &cfg.sampling.sampler, &mut rngs)?);
-    let gaussian = vae.prior(states).rsample(nn::standard_normal(&mut rng::stream(seed, n as u64), [n, z], &device));
+    let gaussian = vae
+        .prior(states)
+        .rsample(nn::standard_normal(&mut rng::stream(seed, n as u64), [n, z], &device));
     let gaussian = nn::to_vec(gaussian);
 
     let pca = Pca::fit(&pairs.means, n, z, 2);

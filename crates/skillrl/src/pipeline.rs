@@ -13,14 +13,16 @@ use crate::env::Task;
 use crate::env::maze2d::Profile;
 use crate::error::{Error, Result};
 use crate::nn::{self, Module};
+use crate::plan::CemConfig;
 use crate::policy::bc::{BcStageConfig, train_bc};
 use crate::policy::ldcp::{LdcpConfig, LdcpPolicy};
 use crate::policy::ldgc::LdgcPolicy;
-use crate::plan::CemConfig;
+use crate::policy::vq_plan::{VqCemConfig, VqCemPolicy, VqSearchConfig, VqSearchPolicy};
 use crate::policy::{BcPolicy, OposmConfig, OposmPolicy, Policy, SkillBcPolicy, SkillPolicyConfig};
 use crate::run::RunDir;
-use crate::skill::SkillVae;
 use crate::skill::train::{VaeStageConfig, train_vae};
+use crate::skill::vq_train::{VqStageConfig, train_vq};
+use crate::skill::{SkillVae, VqSkillModel};
 use crate::train::{Progress, TrainConfig, files};
 
 /// The algorithms a run can train.
@@ -40,6 +42,11 @@ pub enum Algo {
     /// The VAE (with its world model), planning skills with CEM in the prior-whitened latent
     /// space (OPOSM, thesis §3.3).
     Oposm,
+    /// VQSkills: the VQ-VAE skill model, planned with CEM whose samples snap to the codebook
+    /// (thesis §3.4).
+    VqCem,
+    /// VQSkills planned by exhaustive search over code sequences.
+    VqSearch,
 }
 
 impl Algo {
@@ -51,6 +58,7 @@ impl Algo {
             Algo::Ldgc => &["vae", stage::GOAL_PRIOR],
             Algo::Ldcp => &["vae", stage::PRIOR],
             Algo::Oposm => &["vae"],
+            Algo::VqCem | Algo::VqSearch => &["vq"],
         }
     }
 
@@ -62,14 +70,24 @@ impl Algo {
             Algo::Ldgc => "ldgc",
             Algo::Ldcp => "ldcp",
             Algo::Oposm => "oposm",
+            Algo::VqCem => "vq-cem",
+            Algo::VqSearch => "vq-search",
         }
     }
 
     /// The algorithm called `name`.
     pub fn parse(name: &str) -> Option<Algo> {
-        [Algo::Bc, Algo::SkillBc, Algo::Ldgc, Algo::Ldcp, Algo::Oposm]
-            .into_iter()
-            .find(|a| a.name() == name)
+        [
+            Algo::Bc,
+            Algo::SkillBc,
+            Algo::Ldgc,
+            Algo::Ldcp,
+            Algo::Oposm,
+            Algo::VqCem,
+            Algo::VqSearch,
+        ]
+        .into_iter()
+        .find(|a| a.name() == name)
     }
 }
 
@@ -119,6 +137,15 @@ pub struct RunConfig {
     /// OPOSM's planner (its execution settings are `skill_policy`'s).
     #[serde(default)]
     pub oposm: CemConfig,
+    /// The VQ skill model stage.
+    #[serde(default)]
+    pub vq: VqStageConfig,
+    /// VQSkills' snapped CEM (execution settings are `skill_policy`'s).
+    #[serde(default)]
+    pub vq_cem: CemConfig,
+    /// VQSkills' exhaustive search.
+    #[serde(default)]
+    pub vq_search: VqSearchConfig,
 }
 
 /// The goal-conditioned prior's default: hindsight goals (see [`GoalKind`]).
@@ -150,6 +177,12 @@ pub struct UserConfig {
     pub ldcp: LdcpConfig,
     /// OPOSM's planner.
     pub oposm: CemConfig,
+    /// The VQ skill model stage.
+    pub vq: VqStageConfig,
+    /// VQSkills' snapped CEM.
+    pub vq_cem: CemConfig,
+    /// VQSkills' exhaustive search.
+    pub vq_search: VqSearchConfig,
 }
 
 impl Default for UserConfig {
@@ -163,6 +196,9 @@ impl Default for UserConfig {
             sampling: PriorSampling::default(),
             ldcp: LdcpConfig::default(),
             oposm: CemConfig::default(),
+            vq: VqStageConfig::default(),
+            vq_cem: CemConfig::default(),
+            vq_search: VqSearchConfig::default(),
         }
     }
 }
@@ -198,12 +234,16 @@ impl RunConfig {
             sampling,
             ldcp,
             oposm,
+            mut vq,
+            vq_cem,
+            vq_search,
         } = user;
         if let Some(seed) = seed {
             vae.train.seed = seed;
             bc.train.seed = seed;
             prior.train.seed = seed;
             goal_prior.train.seed = seed;
+            vq.train.seed = seed;
         }
         let cfg = RunConfig {
             algo,
@@ -219,6 +259,9 @@ impl RunConfig {
             sampling,
             ldcp,
             oposm,
+            vq,
+            vq_cem,
+            vq_search,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -245,6 +288,11 @@ impl RunConfig {
                 self.skill_policy.validate(self.vae.model.horizon)?;
                 self.oposm.validate()
             }
+            Algo::VqCem | Algo::VqSearch => {
+                self.vq.validate()?;
+                self.skill_policy.validate(self.vq.model.horizon)?;
+                self.vq_cem.validate()
+            }
         }
     }
 
@@ -257,6 +305,7 @@ impl RunConfig {
     pub fn seed(&self) -> u64 {
         match self.algo {
             Algo::Bc => self.bc.train.seed,
+            Algo::VqCem | Algo::VqSearch => self.vq.train.seed,
             _ => self.vae.train.seed,
         }
     }
@@ -290,6 +339,7 @@ pub fn train(cfg: &RunConfig, dataset: &Dataset, out: &Path, progress: &mut dyn 
         match stage {
             "vae" => drop(train_vae(dataset, &cfg.vae, &dir, &mut report)?),
             "bc" => drop(train_bc(dataset, &cfg.bc, &dir, &mut report)?),
+            "vq" => drop(train_vq(dataset, &cfg.vq, &dir, &mut report)?),
             stage::PRIOR | stage::GOAL_PRIOR => {
                 let vae = trained_vae(cfg, run.root())?;
                 drop(train_prior(dataset, &vae, cfg.prior_config(stage), &dir, &mut report)?)
@@ -374,6 +424,12 @@ pub fn trained_vae(cfg: &RunConfig, run_dir: &Path) -> Result<SkillVae> {
     Ok(nn::load(vae, stage_weights(run_dir, "vae")?)?.no_grad())
 }
 
+/// The run's trained VQ skill model, frozen as [`trained_vae`].
+fn trained_vq(cfg: &RunConfig, run_dir: &Path) -> Result<VqSkillModel> {
+    let model = VqSkillModel::new(&cfg.vq.model, cfg.obs_dim, cfg.act_dim, 0, &nn::device())?;
+    Ok(nn::load(model, stage_weights(run_dir, "vq")?)?.no_grad())
+}
+
 /// The run's trained prior of stage `name`, frozen as [`trained_vae`].
 pub fn trained_prior(cfg: &RunConfig, run_dir: &Path, name: &str) -> Result<LatentPrior> {
     let stage = cfg.prior_config(name);
@@ -402,7 +458,11 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
     let policy: Box<dyn Policy> = match cfg.algo {
         Algo::Bc => {
             let net = cfg.bc.init(obs_dim, act_dim, 0, &device)?;
-            Box::new(BcPolicy::new(nn::load(net, stage_weights(run_dir, "bc")?)?.no_grad(), obs_dim, device))
+            Box::new(BcPolicy::new(
+                nn::load(net, stage_weights(run_dir, "bc")?)?.no_grad(),
+                obs_dim,
+                device,
+            ))
         }
         Algo::SkillBc => Box::new(SkillBcPolicy::new(
             trained_vae(&cfg, run_dir)?,
@@ -417,8 +477,6 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
             cfg.sampling.clone(),
             cfg.skill_policy.clone(),
             goal_features(&cfg.goal_prior, goal)?,
-            obs_dim,
-            act_dim,
             device,
         )?),
         Algo::Ldcp => Box::new(LdcpPolicy::new(
@@ -428,8 +486,6 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
             cfg.ldcp.clone(),
             cfg.skill_policy.clone(),
             goal,
-            obs_dim,
-            act_dim,
             device,
         )?),
         Algo::Oposm => Box::new(OposmPolicy::new(
@@ -437,6 +493,28 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
             OposmConfig {
                 cem: cfg.oposm.clone(),
                 execute: cfg.skill_policy.clone(),
+            },
+            goal.map(f64::from),
+            obs_dim,
+            act_dim,
+            device,
+        )?),
+        Algo::VqCem => Box::new(VqCemPolicy::new(
+            trained_vq(&cfg, run_dir)?,
+            VqCemConfig {
+                cem: cfg.vq_cem.clone(),
+                execute: cfg.skill_policy.clone(),
+            },
+            goal.map(f64::from),
+            obs_dim,
+            act_dim,
+            device,
+        )?),
+        Algo::VqSearch => Box::new(VqSearchPolicy::new(
+            trained_vq(&cfg, run_dir)?,
+            VqSearchConfig {
+                execute: cfg.skill_policy.clone(),
+                ..cfg.vq_search.clone()
             },
             goal.map(f64::from),
             obs_dim,

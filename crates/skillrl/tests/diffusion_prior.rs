@@ -202,8 +202,6 @@ fn ldcp_executes_the_latent_predicted_closest_to_the_goal() {
             LdcpConfig { depth },
             skill(),
             goal,
-            3,
-            2,
             nn::device(),
         )
         .unwrap();
@@ -253,8 +251,6 @@ fn diffusion_policies_are_independent_of_the_batch() {
                     PriorSampling { sampler, samples: 1 },
                     skill(),
                     vec![0.5, -0.25],
-                    3,
-                    2,
                     nn::device(),
                 )
                 .unwrap(),
@@ -269,8 +265,6 @@ fn diffusion_policies_are_independent_of_the_batch() {
                     LdcpConfig { depth: 2 },
                     skill(),
                     [0.5, -0.25],
-                    3,
-                    2,
                     nn::device(),
                 )
                 .unwrap(),

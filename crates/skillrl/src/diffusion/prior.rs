@@ -55,7 +55,13 @@ impl LatentPrior {
         let z = self.net.z_dim();
         let noise: Vec<Tensor<2>> = rngs.iter_mut().map(|r| nn::standard_normal(r, [rows, z], &device)).collect();
         let bound = Bound::new(&self.net, cond);
-        Ok(sampler::sample_grouped(&bound, &self.schedule, sampler, Tensor::cat(noise, 0), rngs))
+        Ok(sampler::sample_grouped(
+            &bound,
+            &self.schedule,
+            sampler,
+            Tensor::cat(noise, 0),
+            rngs,
+        ))
     }
 }
 

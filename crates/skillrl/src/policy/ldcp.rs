@@ -62,10 +62,9 @@ impl LdcpPolicy {
         cfg: LdcpConfig,
         skill: SkillPolicyConfig,
         goal: [f32; 2],
-        obs_dim: usize,
-        act_dim: usize,
         device: Device,
     ) -> Result<Self> {
+        let (obs_dim, act_dim) = (vae.obs_dim(), vae.act_dim());
         cfg.validate()?;
         skill.validate(vae.horizon())?;
         if vae.world_model.is_none() {

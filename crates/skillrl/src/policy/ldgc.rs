@@ -29,10 +29,9 @@ impl LdgcPolicy {
         sampling: PriorSampling,
         skill: SkillPolicyConfig,
         goal: Vec<f32>,
-        obs_dim: usize,
-        act_dim: usize,
         device: Device,
     ) -> Result<Self> {
+        let (obs_dim, act_dim) = (vae.obs_dim(), vae.act_dim());
         skill.validate(vae.horizon())?;
         if prior.net().cond_dim() != obs_dim + goal.len() {
             return Err(Error::config(

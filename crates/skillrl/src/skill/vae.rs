@@ -307,6 +307,10 @@ pub struct SkillVae {
     horizon: usize,
     #[module(skip)]
     z_dim: usize,
+    #[module(skip)]
+    obs_dim: usize,
+    #[module(skip)]
+    act_dim: usize,
 }
 
 impl SkillVae {
@@ -356,6 +360,8 @@ impl SkillVae {
             beta: cfg.beta,
             horizon: cfg.horizon,
             z_dim: cfg.z_dim,
+            obs_dim,
+            act_dim,
         })
     }
 
@@ -413,5 +419,15 @@ impl SkillVae {
     /// The latent size.
     pub fn z_dim(&self) -> usize {
         self.z_dim
+    }
+
+    /// The state size the model was built for.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// The action size the model was built for.
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
     }
 }

@@ -499,28 +499,23 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
             act_dim,
             device,
         )?),
-        Algo::VqCem => Box::new(VqCemPolicy::new(
-            trained_vq(&cfg, run_dir)?,
-            VqCemConfig {
-                cem: cfg.vq_cem.clone(),
-                execute: cfg.skill_policy.clone(),
-            },
-            goal.map(f64::from),
-            obs_dim,
-            act_dim,
-            device,
-        )?),
-        Algo::VqSearch => Box::new(VqSearchPolicy::new(
-            trained_vq(&cfg, run_dir)?,
-            VqSearchConfig {
-                execute: cfg.skill_policy.clone(),
-                ..cfg.vq_search.clone()
-            },
-            goal.map(f64::from),
-            obs_dim,
-            act_dim,
-            device,
-        )?),
+        Algo::VqCem | Algo::VqSearch => {
+            let model = trained_vq(&cfg, run_dir)?;
+            let (execute, goal) = (cfg.skill_policy.clone(), goal.map(f64::from));
+            if cfg.algo == Algo::VqCem {
+                let plan = VqCemConfig {
+                    cem: cfg.vq_cem.clone(),
+                    execute,
+                };
+                Box::new(VqCemPolicy::new(model, plan, goal, obs_dim, act_dim, device)?)
+            } else {
+                let plan = VqSearchConfig {
+                    execute,
+                    ..cfg.vq_search.clone()
+                };
+                Box::new(VqSearchPolicy::new(model, plan, goal, obs_dim, act_dim, device)?)
+            }
+        }
     };
     Ok((policy, task, cfg))
 }

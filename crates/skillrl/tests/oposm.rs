@@ -7,12 +7,15 @@ use skillrl::env::maze2d::Profile;
 use skillrl::eval::{EvalOptions, evaluate};
 use std::collections::HashMap;
 
-use skillrl::nn::{self, Module, ModuleMapper, Param, Tensor, TensorData};
+use skillrl::nn::{self, Module, Tensor};
 use skillrl::plan::CemConfig;
 use skillrl::policy::oposm::{goal_cost, rollout};
 use skillrl::policy::{Decode, OposmConfig, OposmPolicy, Policy, SkillPolicyConfig};
 use skillrl::rng;
 use skillrl::skill::{DecoderKind, SkillVae, SkillVaeConfig};
+
+mod common;
+use common::{SetParams, matrix};
 
 const OBS: usize = 4;
 const ACT: usize = 2;
@@ -155,42 +158,6 @@ fn planning_beats_the_prior_mean_plan_and_reports_its_cost() {
         assert!(planned < prior, "episode {b}: planned {planned} vs the prior's mean skills {prior}");
     }
     println!("planned {:?}, prior mean plan {prior_plan:?}", plan.best_cost);
-}
-
-/// Overwrites the float parameters named in `values` (by their checkpoint path).
-struct SetParams {
-    path: Vec<String>,
-    values: HashMap<String, Vec<f32>>,
-    set: usize,
-}
-
-impl ModuleMapper for SetParams {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
-
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        match self.values.get(&self.path.join(".")) {
-            Some(v) => {
-                self.set += 1;
-                param.map(|t| Tensor::from_data(TensorData::new(v.clone(), t.dims()), &t.device()))
-            }
-            None => param,
-        }
-    }
-}
-
-/// `rows × cols` zeros with the given entries set.
-fn matrix(rows: usize, cols: usize, entries: &[(usize, usize, f32)]) -> Vec<f32> {
-    let mut m = vec![0.0; rows * cols];
-    for &(r, c, v) in entries {
-        m[r * cols + c] = v;
-    }
-    m
 }
 
 /// A skill model whose world model moves the position by the skill's first two numbers,

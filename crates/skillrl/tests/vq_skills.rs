@@ -10,7 +10,7 @@ use skillrl::data::Chunks;
 use skillrl::env::Task;
 use skillrl::env::maze2d::Profile;
 use skillrl::eval::{EvalOptions, evaluate};
-use skillrl::nn::{self, Module, ModuleMapper, Param, Tensor, TensorData};
+use skillrl::nn::{self, Module, Tensor};
 use skillrl::plan::CemConfig;
 use skillrl::policy::vq_plan::snapped_rollout;
 use skillrl::policy::{Decode, Policy, SkillPolicyConfig, VqCemConfig, VqCemPolicy, VqSearchConfig, VqSearchPolicy};
@@ -20,7 +20,7 @@ use skillrl::skill::{CodeUsage, DecoderKind, VqSkillConfig, VqSkillModel, vq_ter
 use skillrl::train::{Objective, TrainConfig};
 
 mod common;
-use common::smooth_dataset as dataset;
+use common::{SetParams, matrix, smooth_dataset as dataset};
 
 /// A small model for the 3-d states and 2-d actions of `smooth_dataset`.
 fn small(codes: usize, slots: usize) -> VqSkillConfig {
@@ -465,42 +465,6 @@ fn planning_cfg() -> VqSkillConfig {
         min_std: 0.0,
         ..VqSkillConfig::default()
     }
-}
-
-/// Overwrites the float parameters named in `values` (by their checkpoint path).
-struct SetParams {
-    path: Vec<String>,
-    values: HashMap<String, Vec<f32>>,
-    set: usize,
-}
-
-impl ModuleMapper for SetParams {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
-
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        match self.values.get(&self.path.join(".")) {
-            Some(v) => {
-                self.set += 1;
-                param.map(|t| Tensor::from_data(TensorData::new(v.clone(), t.dims()), &t.device()))
-            }
-            None => param,
-        }
-    }
-}
-
-/// `rows × cols` zeros with the given entries set.
-fn matrix(rows: usize, cols: usize, entries: &[(usize, usize, f32)]) -> Vec<f32> {
-    let mut m = vec![0.0; rows * cols];
-    for &(r, c, v) in entries {
-        m[r * cols + c] = v;
-    }
-    m
 }
 
 /// The codes c0 = (1, 0), c1 = (0, 1), c2 = (−1, 0).

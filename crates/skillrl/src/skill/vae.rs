@@ -313,17 +313,23 @@ pub struct SkillVae {
     act_dim: usize,
 }
 
+/// A skill model needs both states and actions.
+pub(crate) fn check_dims(obs_dim: usize, act_dim: usize) -> Result<()> {
+    if obs_dim == 0 || act_dim == 0 {
+        return Err(Error::config(
+            format!("a skill model needs states and actions, got obs_dim {obs_dim} and act_dim {act_dim}"),
+            "check the dataset: `skillrl data info PATH`",
+        ));
+    }
+    Ok(())
+}
+
 impl SkillVae {
     /// A freshly initialised model for `obs_dim`-dimensional states and `act_dim`-dimensional
     /// actions; the weights are a function of `seed` alone.
     pub fn new(cfg: &SkillVaeConfig, obs_dim: usize, act_dim: usize, seed: u64, device: &nn::Device) -> Result<Self> {
         cfg.validate()?;
-        if obs_dim == 0 || act_dim == 0 {
-            return Err(Error::config(
-                format!("a skill model needs states and actions, got obs_dim {obs_dim} and act_dim {act_dim}"),
-                "check the dataset: `skillrl data info PATH`",
-            ));
-        }
+        check_dims(obs_dim, act_dim)?;
         nn::try_init_seeded(device, seed, |device| Self::build(cfg, obs_dim, act_dim, device))
     }
 

@@ -273,12 +273,7 @@ impl VqSkillModel {
     /// actions; the weights are a function of `seed` alone. The codes start U(−1/k, 1/k), as V's.
     pub fn new(cfg: &VqSkillConfig, obs_dim: usize, act_dim: usize, seed: u64, device: &nn::Device) -> Result<Self> {
         cfg.validate()?;
-        if obs_dim == 0 || act_dim == 0 {
-            return Err(Error::config(
-                format!("a skill model needs states and actions, got obs_dim {obs_dim} and act_dim {act_dim}"),
-                "check the dataset: `skillrl data info PATH`",
-            ));
-        }
+        super::vae::check_dims(obs_dim, act_dim)?;
         nn::try_init_seeded(device, seed, |device| Self::build(cfg, obs_dim, act_dim, device))
     }
 

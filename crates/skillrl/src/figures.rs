@@ -72,8 +72,8 @@ pub fn latents(run_dir: &Path, max_states: usize, seed: u64) -> Result<Scatter> 
     );
     for (k, (name, data)) in [
         ("posterior q(z | τ) (ground truth)", &pairs.means),
-        ("diffusion prior p(z | s₀)", &diffusion),
-        ("VAE Gaussian prior p(z | s₀)", &gaussian),
+        ("diffusion prior p(z | s)", &diffusion),
+        ("VAE Gaussian prior p(z | s)", &gaussian),
     ]
     .into_iter()
     .enumerate()

@@ -9,6 +9,7 @@ pub mod bc;
 mod expert;
 mod latent_loop;
 pub mod ldcp;
+pub mod ldcq;
 pub mod ldgc;
 pub mod oposm;
 mod random;
@@ -16,6 +17,7 @@ pub mod skill_bc;
 
 pub use bc::BcPolicy;
 pub use expert::ExpertPolicy;
+pub use ldcq::{LdcqPolicy, Proposal};
 pub use oposm::{OposmConfig, OposmPolicy};
 pub use random::RandomPolicy;
 pub use skill_bc::{Decode, SkillBcPolicy, SkillPolicyConfig};

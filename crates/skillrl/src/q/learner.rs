@@ -25,7 +25,7 @@ use super::replay::ReplayConfig;
 use super::target::{SupportTargets, TargetRule, first_argmax, support_targets};
 use crate::error::{Error, Result};
 use crate::fsio;
-use crate::nn::{self, Device, Ema, OptimConfig, Optimizer, Tensor};
+use crate::nn::{self, Device, Ema, Module, OptimConfig, Optimizer, Tensor};
 use crate::rng;
 
 /// Everything the Q-learning stage needs to build its learner and its replay buffer. Plain data.
@@ -382,6 +382,22 @@ impl QLearner {
             q_mean: q_sum / n,
             target_mean,
         })
+    }
+
+    /// The learner for acting: its online nets moved off autodiff ([`Module::valid`]), so that
+    /// [`value`](Self::value) on states and candidates without autodiff records nothing. (A
+    /// forward pass on the autodiff device leaves graph entries that only later backward passes
+    /// sweep; an evaluation would pile them up.) Such a learner can no longer be trained.
+    pub fn into_inference(mut self) -> Self {
+        self.critics = self
+            .critics
+            .into_iter()
+            .map(|c| Critic {
+                online: c.online.valid(),
+                ..c
+            })
+            .collect();
+        self
     }
 
     /// The value of acting from each of B states `[B, S]` with the best of its n candidate

@@ -100,6 +100,10 @@ enum TrainCommand {
     Oposm(TrainArgs),
     /// VQSkills: the VQ-VAE skill model (evaluates as `vq-cem`, or `vq-search:RUNDIR`).
     Vq(TrainArgs),
+    /// LDCQ: the VAE, the diffusion prior, latent support sets, then batch-constrained Q-learning.
+    Ldcq(TrainArgs),
+    /// BCQ-H: the VAE, support sets from its Gaussian prior, then the same Q-learning.
+    BcqH(TrainArgs),
     /// A diffusion prior on the latents of a run's trained VAE, added to that run.
     Prior(PriorArgs),
 }
@@ -144,9 +148,12 @@ struct TrainArgs {
     /// Training steps of the first stage (VAE or BC), overriding the config's.
     #[arg(long)]
     steps: Option<u64>,
-    /// Training steps of the diffusion prior (LDGC, LDCP), overriding the config's.
+    /// Training steps of the diffusion prior (LDGC, LDCP, LDCQ), overriding the config's.
     #[arg(long)]
     prior_steps: Option<u64>,
+    /// Q-learning steps (LDCQ, BCQ-H), overriding the config's.
+    #[arg(long)]
+    q_steps: Option<u64>,
 }
 
 #[derive(Args)]
@@ -184,7 +191,7 @@ struct EvalArgs {
     /// Policies, comma-separated: `expert` (D4RL's waypoint controller, fresh plan per episode),
     /// `random`, a run directory made by `skillrl train` (acting as its algorithm), or
     /// `ALGO:RUNDIR` to act as another algorithm the run's stages support (`skill-bc`, `ldgc`,
-    /// `ldcp`, `oposm`, `vq-cem`, `vq-search`).
+    /// `ldcp`, `oposm`, `vq-cem`, `vq-search`, `ldcq`, `bcq-h`).
     #[arg(long, value_delimiter = ',', default_value = "expert")]
     policy: Vec<String>,
     /// Diffusion sampler of LDGC/LDCP: ddpm, ddim or dpm (DPM-Solver++(2M)) [default: the run's].
@@ -261,6 +268,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Ldcp(args)) => train(Algo::Ldcp, args),
         Command::Train(TrainCommand::Oposm(args)) => train(Algo::Oposm, args),
         Command::Train(TrainCommand::Vq(args)) => train(Algo::VqCem, args),
+        Command::Train(TrainCommand::Ldcq(args)) => train(Algo::Ldcq, args),
+        Command::Train(TrainCommand::BcqH(args)) => train(Algo::BcqH, args),
         Command::Train(TrainCommand::Prior(args)) => train_prior(args),
         Command::Eval(args) => eval(args),
         Command::Plot(PlotCommand::Latents(args)) => {
@@ -398,6 +407,9 @@ fn train(algo: Algo, args: TrainArgs) -> Result<()> {
         cfg.prior.train.steps = steps;
         cfg.goal_prior.train.steps = steps;
     }
+    if let Some(steps) = args.q_steps {
+        cfg.q.steps = steps;
+    }
     let out = args
         .out
         .unwrap_or_else(|| Path::new("runs").join(format!("{}-{}-s{}", algo.name(), cfg.task, cfg.seed())));
@@ -461,7 +473,11 @@ impl StageBars {
         let (_, b) = self.0.as_ref().expect("set above");
         b.set_position(p.step);
         let val = p.val.map(|v| format!(" val {v:.4}")).unwrap_or_default();
-        b.set_message(format!("{stage} loss {:.4}{val}", p.loss));
+        if stage == stage::SUPPORT {
+            b.set_message(format!("{stage} {:.0} latents/s", p.loss));
+        } else {
+            b.set_message(format!("{stage} loss {:.4}{val}", p.loss));
+        }
     }
 
     fn finish(&mut self) {
@@ -478,7 +494,7 @@ fn make_policy(name: &str, args: &EvalArgs) -> Result<(Box<dyn Policy>, Task)> {
         Some((algo, dir)) if !Path::new(name).exists() => {
             let parsed = Algo::parse(algo).with_context(|| {
                 format!(
-                    "unknown algorithm `{algo}` in `{name}`; fix: use bc, skill-bc, ldgc, ldcp, oposm, vq-cem or vq-search before the colon"
+                    "unknown algorithm `{algo}` in `{name}`; fix: use bc, skill-bc, ldgc, ldcp, oposm, vq-cem, vq-search, ldcq or bcq-h before the colon"
                 )
             })?;
             (Some(parsed), dir)

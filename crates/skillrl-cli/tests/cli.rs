@@ -135,6 +135,7 @@ fn diffusion_pipeline_end_to_end() {
                 [prior]\nstride = 4\n[prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[prior.train]\nbatch_size = 16\n\
                 [goal_prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[goal_prior.train]\nbatch_size = 16\n\
                 [vq.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vq.train]\nbatch_size = 8\n[vq_cem]\npopulation = 8\niterations = 2\ndepth = 2\n[vq_search]\nlimit = 100000\n\
+                [q]\nbatch_size = 8\nstride = 4\n[q.support]\nsamples = 4\n\
                 [skill_policy]\nreplan_every = 4\n[sampling]\nsamples = 3\n[oposm]\npopulation = 8\niterations = 2\ndepth = 2\n";
     std::fs::write(d.join("tiny.toml"), tiny).unwrap();
     let base = ["--dataset", "u.hdf5", "--config", "tiny.toml", "--out", "run"];
@@ -177,6 +178,23 @@ fn diffusion_pipeline_end_to_end() {
     for policy in ["vq", "vq-search:vq"] {
         let report: serde_json::Value = serde_json::from_str(&ok(d, &["eval", "--policy", policy, "--episodes", "2", "--json"])).unwrap();
         assert_eq!(report["episodes"], 2, "{policy}: {report}");
+    }
+    for (algo, out) in [("ldcq", "ldcq"), ("bcq-h", "bcqh")] {
+        ok(
+            d,
+            &[
+                &["train", algo][..],
+                &base[..4],
+                &["--out", out, "--steps", "3", "--prior-steps", "3", "--q-steps", "3"],
+            ]
+            .concat(),
+        );
+        let report: serde_json::Value = serde_json::from_str(&ok(d, &["eval", "--policy", out, "--episodes", "2", "--json"])).unwrap();
+        assert_eq!(
+            (report["policy"].as_str(), report["episodes"].as_u64()),
+            (Some(algo), Some(2)),
+            "{report}"
+        );
     }
     ok(d, &["plot", "latents", "run"]);
     ok(d, &["plot", "curves", "run"]);

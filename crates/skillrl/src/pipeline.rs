@@ -16,9 +16,12 @@ use crate::nn::{self, Module};
 use crate::plan::CemConfig;
 use crate::policy::bc::{BcStageConfig, train_bc};
 use crate::policy::ldcp::{LdcpConfig, LdcpPolicy};
+use crate::policy::ldcq::{LdcqPolicy, Proposal};
 use crate::policy::ldgc::LdgcPolicy;
 use crate::policy::vq_plan::{VqCemConfig, VqCemPolicy, VqSearchConfig, VqSearchPolicy};
 use crate::policy::{BcPolicy, OposmConfig, OposmPolicy, Policy, SkillBcPolicy, SkillPolicyConfig};
+use crate::q::stage::{QStageConfig, build_support, train_q, trained_learner};
+use crate::q::support::{SupportProgress, SupportSet, SupportSource};
 use crate::run::RunDir;
 use crate::skill::train::{VaeStageConfig, train_vae};
 use crate::skill::vq_train::{VqStageConfig, train_vq};
@@ -47,6 +50,11 @@ pub enum Algo {
     VqCem,
     /// VQSkills planned by exhaustive search over code sequences.
     VqSearch,
+    /// LDCQ: the VAE, the diffusion prior, latent support sets drawn from it, and batch-constrained
+    /// Q-learning over them; acts with the argmax of min(Q₀, Q₁) over prior draws (thesis §4.3.2).
+    Ldcq,
+    /// BCQ-H: LDCQ with the VAE's Gaussian prior in place of the diffusion prior.
+    BcqH,
 }
 
 impl Algo {
@@ -59,6 +67,8 @@ impl Algo {
             Algo::Ldcp => &["vae", stage::PRIOR],
             Algo::Oposm => &["vae"],
             Algo::VqCem | Algo::VqSearch => &["vq"],
+            Algo::Ldcq => &["vae", stage::PRIOR, stage::SUPPORT, stage::Q],
+            Algo::BcqH => &["vae", stage::SUPPORT, stage::Q],
         }
     }
 
@@ -72,6 +82,8 @@ impl Algo {
             Algo::Oposm => "oposm",
             Algo::VqCem => "vq-cem",
             Algo::VqSearch => "vq-search",
+            Algo::Ldcq => "ldcq",
+            Algo::BcqH => "bcq-h",
         }
     }
 
@@ -85,6 +97,8 @@ impl Algo {
             Algo::Oposm,
             Algo::VqCem,
             Algo::VqSearch,
+            Algo::Ldcq,
+            Algo::BcqH,
         ]
         .into_iter()
         .find(|a| a.name() == name)
@@ -97,6 +111,10 @@ pub mod stage {
     pub const PRIOR: &str = "prior";
     /// The goal-conditioned diffusion prior p(z | s, g) of LDGC.
     pub const GOAL_PRIOR: &str = "goal-prior";
+    /// The latent support sets of the chunks' next states (LDCQ, BCQ-H).
+    pub const SUPPORT: &str = "support";
+    /// The Q-learning stage.
+    pub const Q: &str = "q";
 }
 
 /// Everything a run did, resolved: written to the run directory's `config.toml`.
@@ -146,6 +164,9 @@ pub struct RunConfig {
     /// VQSkills' exhaustive search.
     #[serde(default)]
     pub vq_search: VqSearchConfig,
+    /// The support-set and Q-learning stages (LDCQ, BCQ-H).
+    #[serde(default)]
+    pub q: QStageConfig,
 }
 
 /// The goal-conditioned prior's default: hindsight goals (see [`GoalKind`]).
@@ -183,6 +204,8 @@ pub struct UserConfig {
     pub vq_cem: CemConfig,
     /// VQSkills' exhaustive search.
     pub vq_search: VqSearchConfig,
+    /// The support-set and Q-learning stages.
+    pub q: QStageConfig,
 }
 
 impl Default for UserConfig {
@@ -199,6 +222,7 @@ impl Default for UserConfig {
             vq: VqStageConfig::default(),
             vq_cem: CemConfig::default(),
             vq_search: VqSearchConfig::default(),
+            q: QStageConfig::default(),
         }
     }
 }
@@ -237,6 +261,7 @@ impl RunConfig {
             mut vq,
             vq_cem,
             vq_search,
+            mut q,
         } = user;
         if let Some(seed) = seed {
             vae.train.seed = seed;
@@ -244,6 +269,7 @@ impl RunConfig {
             prior.train.seed = seed;
             goal_prior.train.seed = seed;
             vq.train.seed = seed;
+            q.seed = seed;
         }
         let cfg = RunConfig {
             algo,
@@ -262,6 +288,7 @@ impl RunConfig {
             vq,
             vq_cem,
             vq_search,
+            q,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -292,6 +319,18 @@ impl RunConfig {
                 self.vq.validate()?;
                 self.skill_policy.validate(self.vq.model.horizon)?;
                 self.vq_cem.validate()
+            }
+            Algo::Ldcq | Algo::BcqH => {
+                self.vae.validate()?;
+                self.skill_policy.validate(self.vae.model.horizon)?;
+                self.q.validate()?;
+                if self.algo == Algo::Ldcq {
+                    self.prior.validate()?;
+                    let schedule = Schedule::new(&self.prior.schedule)?;
+                    self.q.support.sampler.validate(&schedule)?;
+                    self.sampling.validate(&schedule)?;
+                }
+                Ok(())
             }
         }
     }
@@ -340,6 +379,32 @@ pub fn train(cfg: &RunConfig, dataset: &Dataset, out: &Path, progress: &mut dyn 
             "vae" => drop(train_vae(dataset, &cfg.vae, &dir, &mut report)?),
             "bc" => drop(train_bc(dataset, &cfg.bc, &dir, &mut report)?),
             "vq" => drop(train_vq(dataset, &cfg.vq, &dir, &mut report)?),
+            stage::SUPPORT => {
+                let vae = trained_vae(cfg, run.root())?;
+                // The bar shows the generation rate where the other stages show their loss.
+                let mut shown = |p: &SupportProgress| {
+                    report(&Progress {
+                        step: p.done as u64,
+                        steps: p.total as u64,
+                        loss: p.latents_per_s,
+                        val: None,
+                    })
+                };
+                let prior = match cfg.algo {
+                    Algo::Ldcq => Some(trained_prior(cfg, run.root(), stage::PRIOR)?),
+                    _ => None,
+                };
+                let source = match &prior {
+                    Some(prior) => SupportSource::Diffusion(prior, &cfg.q.support.sampler),
+                    None => SupportSource::GaussianPrior(&vae),
+                };
+                drop(build_support(dataset, &vae, &source, &cfg.q, &dir, &mut shown)?)
+            }
+            stage::Q => {
+                let vae = trained_vae(cfg, run.root())?;
+                let mut support = SupportSet::open(&run.root().join(stage::SUPPORT))?;
+                drop(train_q(dataset, &vae, &mut support, &cfg.q, &dir, &mut report)?)
+            }
             stage::PRIOR | stage::GOAL_PRIOR => {
                 let vae = trained_vae(cfg, run.root())?;
                 drop(train_prior(dataset, &vae, cfg.prior_config(stage), &dir, &mut report)?)
@@ -515,6 +580,27 @@ pub fn load_policy(run_dir: &Path, algo: Option<Algo>, adjust: impl FnOnce(&mut 
                 };
                 Box::new(VqSearchPolicy::new(model, plan, goal, obs_dim, act_dim, device)?)
             }
+        }
+        Algo::Ldcq | Algo::BcqH => {
+            let learner = trained_learner(&cfg.q, &run_dir.join(stage::Q), &device)?;
+            let proposal = if cfg.algo == Algo::Ldcq {
+                Proposal::Diffusion {
+                    prior: Box::new(trained_prior(&cfg, run_dir, stage::PRIOR)?),
+                    sampler: cfg.sampling.sampler.clone(),
+                }
+            } else {
+                Proposal::GaussianPrior
+            };
+            Box::new(LdcqPolicy::new(
+                trained_vae(&cfg, run_dir)?,
+                learner,
+                proposal,
+                cfg.sampling.samples,
+                cfg.skill_policy.clone(),
+                obs_dim,
+                act_dim,
+                device,
+            )?)
         }
     };
     Ok((policy, task, cfg))

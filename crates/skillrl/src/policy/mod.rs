@@ -9,6 +9,7 @@ pub mod bc;
 mod expert;
 mod latent_loop;
 pub mod ldcp;
+pub mod ldcq;
 pub mod ldgc;
 pub mod oposm;
 mod random;
@@ -17,6 +18,7 @@ pub mod vq_plan;
 
 pub use bc::BcPolicy;
 pub use expert::ExpertPolicy;
+pub use ldcq::{LdcqPolicy, Proposal};
 pub use oposm::{OposmConfig, OposmPolicy};
 pub use random::RandomPolicy;
 pub use skill_bc::{Decode, SkillBcPolicy, SkillPolicyConfig};

@@ -233,18 +233,6 @@ impl Scatter {
     /// The figure as PNG bytes.
     pub fn render(&self) -> Result<Vec<u8>> {
         let layout = self.layout()?;
-        let mut canvas = Canvas::new(layout.width, layout.height, Color::WHITE);
-        let frame = self.frame();
-        draw_grid(&mut canvas, &layout);
-        clip_to_plot(&mut canvas, &layout.plot);
-        for s in &self.series {
-            for &(x, y) in s.points.iter().filter(|p| p.0.is_finite() && p.1.is_finite()) {
-                let (px, py) = layout.to_pixel(x, y);
-                canvas.disc(px, py, s.radius, s.color, s.alpha);
-            }
-        }
-        canvas.set_clip(None);
-        frame.draw_axes(&mut canvas, &layout);
         let entries: Vec<(&str, Swatch)> = self
             .series
             .iter()
@@ -257,8 +245,14 @@ impl Scatter {
                 (s.name.as_str(), swatch)
             })
             .collect();
-        draw_legend(&mut canvas, layout.legend, &entries);
-        Ok(canvas.encode_png())
+        Ok(self.frame().render(&layout, &entries, |canvas| {
+            for s in &self.series {
+                for &(x, y) in s.points.iter().filter(|p| p.0.is_finite() && p.1.is_finite()) {
+                    let (px, py) = layout.to_pixel(x, y);
+                    canvas.disc(px, py, s.radius, s.color, s.alpha);
+                }
+            }
+        }))
     }
 
     /// Renders the figure and writes it to `path` atomically (creating its directory).
@@ -391,15 +385,6 @@ impl LineChart {
     /// The figure as PNG bytes.
     pub fn render(&self) -> Result<Vec<u8>> {
         let layout = self.layout()?;
-        let mut canvas = Canvas::new(layout.width, layout.height, Color::WHITE);
-        let frame = self.frame();
-        draw_grid(&mut canvas, &layout);
-        clip_to_plot(&mut canvas, &layout.plot);
-        for s in &self.series {
-            canvas.polylines(&self.pixel_runs(s, &layout), s.width, s.color);
-        }
-        canvas.set_clip(None);
-        frame.draw_axes(&mut canvas, &layout);
         let entries: Vec<(&str, Swatch)> = self
             .series
             .iter()
@@ -411,8 +396,11 @@ impl LineChart {
                 (s.name.as_str(), swatch)
             })
             .collect();
-        draw_legend(&mut canvas, layout.legend, &entries);
-        Ok(canvas.encode_png())
+        Ok(self.frame().render(&layout, &entries, |canvas| {
+            for s in &self.series {
+                canvas.polylines(&self.pixel_runs(s, &layout), s.width, s.color);
+            }
+        }))
     }
 
     /// Renders the figure and writes it to `path` atomically (creating its directory).
@@ -505,6 +493,19 @@ struct Frame<'a> {
 }
 
 impl Frame<'_> {
+    /// The chart both figure kinds share: grid, the data (drawn by `data`, clipped to the plot
+    /// area), axes with their labels and title, legend; as PNG bytes.
+    fn render(&self, layout: &Layout, legend: &[(&str, Swatch)], data: impl FnOnce(&mut Canvas)) -> Vec<u8> {
+        let mut canvas = Canvas::new(layout.width, layout.height, Color::WHITE);
+        draw_grid(&mut canvas, layout);
+        clip_to_plot(&mut canvas, &layout.plot);
+        data(&mut canvas);
+        canvas.set_clip(None);
+        self.draw_axes(&mut canvas, layout);
+        draw_legend(&mut canvas, layout.legend, legend);
+        canvas.encode_png()
+    }
+
     /// Margins sized to the texts and tick labels, then the axes over the plot area that is left:
     /// a linear x axis over `x` and a y axis over `y`, logarithmic if `log_y`.
     fn layout(&self, x: (f64, f64), y: (f64, f64), log_y: bool) -> Result<Layout> {

@@ -202,3 +202,65 @@ fn diffusion_pipeline_end_to_end() {
         assert!(std::fs::read(d.join("run").join(png)).unwrap().starts_with(b"\x89PNG"), "{png}");
     }
 }
+
+/// `skillrl run` for two algorithms, run again (all cached), then `skillrl report` over both.
+#[test]
+fn run_then_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(d, &["data", "gen", "maze2d-umaze-v1", "--samples", "3000", "--out", "u.hdf5"]);
+    let tiny = "[vae.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vae.train]\nsteps = 4\nbatch_size = 8\n\
+                [bc]\nhidden = 16\n[bc.train]\nsteps = 4\nbatch_size = 16\n\
+                [prior]\nstride = 4\n[prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[prior.train]\nsteps = 3\nbatch_size = 16\n\
+                [q]\nsteps = 3\nlog_every = 1\nbatch_size = 8\nstride = 4\n[q.support]\nsamples = 4\n\
+                [skill_policy]\nreplan_every = 4\n[sampling]\nsamples = 3\n";
+    std::fs::write(d.join("tiny.toml"), tiny).unwrap();
+    let run = [
+        "run",
+        "ldcq,bc",
+        "--task",
+        "maze2d-umaze-v1",
+        "--config",
+        "tiny.toml",
+        "--dataset",
+        "u.hdf5",
+        "--episodes",
+        "2",
+    ];
+    let out = ok(d, &run);
+    assert!(
+        out.contains("runs/ldcq-maze2d-umaze-v1-tiny-s0") && out.contains("runs/bc-maze2d-umaze-v1-tiny-s0"),
+        "{out}"
+    );
+    assert!(out.contains("maze2d-umaze-v1      ldcq      normalized"), "{out}");
+    assert!(out.contains("published: bc 3.8"), "{out}");
+    let again = ok(d, &run);
+    assert_eq!(again.matches("done before").count(), 4 + 1 + 2, "{again}");
+
+    let err = fails(d, &["run", "ldcq", "--task", "maze2d-umaze-v1", "--preset", "fast"]);
+    assert!(err.contains("no `fast` preset") && err.contains("quick"), "{err}");
+    let err = fails(d, &["run", "ldcq", "--task", "maze2d-umaze-v1", "--dataset", "missing.hdf5"]);
+    assert!(err.contains("missing.hdf5") && err.contains("does not exist"), "{err}");
+
+    let out = ok(
+        d,
+        &[
+            "report",
+            "runs/ldcq-maze2d-umaze-v1-tiny-s0",
+            "runs/bc-maze2d-umaze-v1-tiny-s0",
+            "--out",
+            "results/table.md",
+        ],
+    );
+    assert!(out.contains("results/table.md"), "{out}");
+    let table = std::fs::read_to_string(d.join("results/table.md")).unwrap();
+    assert!(
+        table.contains("| maze2d-umaze-v1 | bc | tiny | 0 |") && table.contains("| 3.8 |"),
+        "{table}"
+    );
+    assert!(table.contains("| maze2d-umaze-v1 | ldcq | tiny | 0 |"), "{table}");
+    let png = d.join("results/curves-maze2d-umaze-v1-ldcq-tiny-q.png");
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    let err = fails(d, &["report", "runs/nothing"]);
+    assert!(err.contains("not a run directory"), "{err}");
+}

@@ -91,27 +91,9 @@ pub fn learning_curves(run_dir: &Path) -> Result<Vec<(String, LineChart)>> {
     let cfg: RunConfig = RunDir::open(run_dir)?.config()?;
     let mut charts = Vec::new();
     for &name in cfg.algo.stages() {
-        let path = run_dir.join(name).join(files::METRICS);
-        if !path.is_file() {
+        let Some((train, val)) = loss_curves(&run_dir.join(name).join(files::METRICS))? else {
             continue;
-        }
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let (mut train, mut val) = (Vec::new(), Vec::new());
-        for line in text.lines() {
-            let row: Value = serde_json::from_str(line).map_err(|e| {
-                Error::config(
-                    format!("{}: a line is not JSON ({e})", path.display()),
-                    "the metrics file is damaged; retrain the stage to rewrite it",
-                )
-            })?;
-            let (Some(step), Some(loss)) = (row["step"].as_f64(), row["loss"].as_f64()) else {
-                continue;
-            };
-            match row["split"].as_str() {
-                Some("val") => val.push((step, loss)),
-                _ => train.push((step, loss)),
-            }
-        }
+        };
         let mut chart = LineChart::new(format!("{}: {name}", cfg.task), "step", "loss");
         chart.series.push(LineSeries::new("training", train, Color::series(0)));
         if !val.is_empty() {
@@ -120,4 +102,56 @@ pub fn learning_curves(run_dir: &Path) -> Result<Vec<(String, LineChart)>> {
         charts.push((name.to_string(), chart));
     }
     Ok(charts)
+}
+
+/// The training loss of every stage across the seeds of one task, algorithm and config: one chart
+/// per stage, a line per seed. `runs` holds each seed with its run directory.
+pub fn seed_curves(runs: &[(u64, &Path)]) -> Result<Vec<(String, LineChart)>> {
+    let Some((_, first)) = runs.first() else {
+        return Ok(Vec::new());
+    };
+    let cfg: RunConfig = RunDir::open(first)?.config()?;
+    let mut charts = Vec::new();
+    for &name in cfg.algo.stages() {
+        let title = format!("{} {}: {name}", cfg.algo.name(), cfg.task);
+        let mut chart = LineChart::new(title, "step", "training loss");
+        for (k, (seed, dir)) in runs.iter().enumerate() {
+            if let Some((train, _)) = loss_curves(&dir.join(name).join(files::METRICS))? {
+                chart.series.push(LineSeries::new(format!("seed {seed}"), train, Color::series(k)));
+            }
+        }
+        if !chart.series.is_empty() {
+            charts.push((name.to_string(), chart));
+        }
+    }
+    Ok(charts)
+}
+
+/// (step, loss) points.
+type Curve = Vec<(f64, f64)>;
+
+/// The (step, loss) points of a stage's metrics log, training and validation rows apart; `None`
+/// when the stage logs none (the support sets).
+fn loss_curves(path: &Path) -> Result<Option<(Curve, Curve)>> {
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for line in text.lines() {
+        let row: Value = serde_json::from_str(line).map_err(|e| {
+            Error::config(
+                format!("{}: a line is not JSON ({e})", path.display()),
+                "the metrics file is damaged; retrain the stage to rewrite it",
+            )
+        })?;
+        let (Some(step), Some(loss)) = (row["step"].as_f64(), row["loss"].as_f64()) else {
+            continue;
+        };
+        match row["split"].as_str() {
+            Some("val") => val.push((step, loss)),
+            _ => train.push((step, loss)),
+        }
+    }
+    Ok(Some((train, val)))
 }

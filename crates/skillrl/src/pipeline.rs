@@ -1,6 +1,7 @@
 //! The pipeline behind `skillrl train` and `skillrl eval --policy RUNDIR`: one resolved
 //! [`RunConfig`] per run directory, the stages it trains (top to bottom), and the policy it yields.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -115,6 +116,8 @@ pub mod stage {
     pub const SUPPORT: &str = "support";
     /// The Q-learning stage.
     pub const Q: &str = "q";
+    /// The evaluation `skillrl run` ends with (a file, `eval.json`, not a directory).
+    pub const EVAL: &str = "eval";
 }
 
 /// Everything a run did, resolved: written to the run directory's `config.toml`.
@@ -170,7 +173,7 @@ pub struct RunConfig {
 }
 
 /// The goal-conditioned prior's default: hindsight goals (see [`GoalKind`]). Measured on
-/// maze2d-umaze-v1 with `configs/quick-maze2d.toml` (one seed, 100 episodes): LDGC 56.0 ± 2.0 with
+/// maze2d-umaze-v1 with `configs/cpu-maze2d.toml` (one seed, 100 episodes): LDGC 56.0 ± 2.0 with
 /// hindsight goals, 48.2 ± 1.6 with the behaviour's `infos/goal` waypoints.
 pub fn default_goal_prior() -> PriorStageConfig {
     PriorStageConfig {
@@ -351,6 +354,59 @@ impl RunConfig {
         }
     }
 
+    /// The first of the algorithm's stages whose result would differ if it were trained with
+    /// `other` instead of `self` (every later stage depends on it), or [`stage::EVAL`] when only
+    /// the evaluation differs (how the policy acts, or the task), or `None` when the two are the
+    /// same.
+    pub fn first_changed_stage(&self, other: &RunConfig) -> Option<&'static str> {
+        let stages = self.algo.stages();
+        if self.algo != other.algo {
+            return stages.first().copied();
+        }
+        match stages.iter().find(|s| self.stage_inputs(s) != other.stage_inputs(s)) {
+            Some(&s) => Some(s),
+            None if self != other => Some(stage::EVAL),
+            None => None,
+        }
+    }
+
+    /// Everything stage `name`'s artifact depends on, as a comparable value: the dataset, the
+    /// stage's own config and, recursively, the inputs of the stages it reads. Two runs (of any
+    /// algorithms) with equal inputs to a stage would train the same artifact, so one may reuse
+    /// the other's.
+    pub fn stage_inputs(&self, name: &str) -> serde_json::Value {
+        let q = &self.q;
+        let (own, reads): (serde_json::Value, &[&str]) = match name {
+            "vae" => (to_json(&self.vae), &[]),
+            "bc" => (to_json(&self.bc), &[]),
+            "vq" => (to_json(&self.vq), &[]),
+            stage::PRIOR | stage::GOAL_PRIOR => (to_json(self.prior_config(name)), &["vae"]),
+            // The support sets depend on the chunks (stride, γ), the draws (seed), the sampler
+            // and the source: LDCQ's diffusion prior or BCQ-H's Gaussian one.
+            stage::SUPPORT => {
+                let own = serde_json::json!({
+                    "support": to_json(&q.support), "stride": q.stride, "gamma": q.gamma, "seed": q.seed,
+                    "source": if self.algo == Algo::Ldcq { "diffusion" } else { "gaussian-prior" },
+                });
+                let reads: &[&str] = if self.algo == Algo::Ldcq {
+                    &["vae", stage::PRIOR]
+                } else {
+                    &["vae"]
+                };
+                (own, reads)
+            }
+            stage::Q => (to_json(q), &["vae", stage::SUPPORT]),
+            other => unreachable!("unknown stage {other}"),
+        };
+        serde_json::json!({
+            "stage": name,
+            "dataset": self.dataset,
+            "dims": [self.obs_dim, self.act_dim],
+            "config": own,
+            "reads": reads.iter().map(|r| self.stage_inputs(r)).collect::<Vec<_>>(),
+        })
+    }
+
     fn check_dataset(&self, dataset: &Dataset) -> Result<()> {
         if (dataset.obs_dim(), dataset.act_dim()) != (self.obs_dim, self.act_dim) {
             return Err(Error::dataset(
@@ -369,52 +425,143 @@ impl RunConfig {
     }
 }
 
-/// Trains every stage of `cfg` into the run directory `out` (resuming whatever is there).
-/// `progress` gets the stage name with each step's progress.
-pub fn train(cfg: &RunConfig, dataset: &Dataset, out: &Path, progress: &mut dyn FnMut(&str, &Progress)) -> Result<RunDir> {
+/// What [`train`] did with one stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageRecord {
+    /// The stage's name (its directory).
+    pub name: &'static str,
+    /// The stage was already finished, so nothing ran.
+    pub skipped: bool,
+    /// Wall time spent on the stage in this call.
+    pub seconds: f64,
+}
+
+/// File in a run directory with the wall seconds each stage has taken, summed over the calls
+/// that worked on it (a call that was killed adds nothing).
+pub const TIMINGS_FILE: &str = "timings.json";
+
+/// The wall seconds each stage of the run at `run_dir` has taken so far (empty for a new run).
+pub fn read_timings(run_dir: &Path) -> Result<BTreeMap<String, f64>> {
+    let path = run_dir.join(TIMINGS_FILE);
+    if !path.is_file() {
+        return Ok(Default::default());
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| {
+        Error::config(
+            format!("{}: {e}", path.display()),
+            format!("the file is damaged; delete {} (it only holds wall times)", path.display()),
+        )
+    })
+}
+
+/// Adds `seconds` to `stage`'s wall time in the run's [`TIMINGS_FILE`].
+pub fn add_timing(run_dir: &Path, stage: &str, seconds: f64) -> Result<()> {
+    let mut timings = read_timings(run_dir)?;
+    *timings.entry(stage.to_string()).or_default() += seconds;
+    write_timings(run_dir, &timings)
+}
+
+/// Drops the wall times of `stages` from the run's [`TIMINGS_FILE`] (they are being retrained).
+pub fn forget_timings(run_dir: &Path, stages: &[&str]) -> Result<()> {
+    let mut timings = read_timings(run_dir)?;
+    timings.retain(|stage, _| !stages.contains(&stage.as_str()));
+    write_timings(run_dir, &timings)
+}
+
+fn write_timings(run_dir: &Path, timings: &BTreeMap<String, f64>) -> Result<()> {
+    let text = serde_json::to_string_pretty(timings).expect("a map of numbers serialises");
+    crate::fsio::write_atomic(&run_dir.join(TIMINGS_FILE), text.as_bytes())
+}
+
+/// Trains every stage of `cfg` into the run directory `out`: a finished stage is skipped, an
+/// interrupted one resumes from its last checkpoint. `progress` gets the stage name with each
+/// step's progress. Returns the run and what happened to each stage, in order.
+pub fn train(
+    cfg: &RunConfig,
+    dataset: &Dataset,
+    out: &Path,
+    progress: &mut dyn FnMut(&str, &Progress),
+) -> Result<(RunDir, Vec<StageRecord>)> {
     cfg.check_dataset(dataset)?;
     let run = RunDir::create_or_resume(out, cfg)?;
+    let mut records = Vec::new();
     for &stage in cfg.algo.stages() {
-        let dir = run.stage(stage)?;
-        let mut report = |p: &Progress| progress(stage, p);
-        match stage {
-            "vae" => drop(train_vae(dataset, &cfg.vae, &dir, &mut report)?),
-            "bc" => drop(train_bc(dataset, &cfg.bc, &dir, &mut report)?),
-            "vq" => drop(train_vq(dataset, &cfg.vq, &dir, &mut report)?),
-            stage::SUPPORT => {
-                let vae = trained_vae(cfg, run.root())?;
-                // The bar shows the generation rate where the other stages show their loss.
-                let mut shown = |p: &SupportProgress| {
-                    report(&Progress {
-                        step: p.done as u64,
-                        steps: p.total as u64,
-                        loss: p.latents_per_s,
-                        val: None,
-                    })
-                };
-                let prior = match cfg.algo {
-                    Algo::Ldcq => Some(trained_prior(cfg, run.root(), stage::PRIOR)?),
-                    _ => None,
-                };
-                let source = match &prior {
-                    Some(prior) => SupportSource::Diffusion(prior, &cfg.q.support.sampler),
-                    None => SupportSource::GaussianPrior(&vae),
-                };
-                drop(build_support(dataset, &vae, &source, &cfg.q, &dir, &mut shown)?)
-            }
-            stage::Q => {
-                let vae = trained_vae(cfg, run.root())?;
-                let mut support = SupportSet::open(&run.root().join(stage::SUPPORT))?;
-                drop(train_q(dataset, &vae, &mut support, &cfg.q, &dir, &mut report)?)
-            }
-            stage::PRIOR | stage::GOAL_PRIOR => {
-                let vae = trained_vae(cfg, run.root())?;
-                drop(train_prior(dataset, &vae, cfg.prior_config(stage), &dir, &mut report)?)
-            }
-            other => unreachable!("unknown stage {other}"),
+        let start = std::time::Instant::now();
+        let skipped = stage_finished(cfg, run.root(), stage)?;
+        if !skipped {
+            train_stage(cfg, dataset, &run, stage, &mut |p| progress(stage, p))?;
+            add_timing(run.root(), stage, start.elapsed().as_secs_f64())?;
         }
+        records.push(StageRecord {
+            name: stage,
+            skipped,
+            seconds: start.elapsed().as_secs_f64(),
+        });
     }
-    Ok(run)
+    Ok((run, records))
+}
+
+/// Whether `stage` of the run at `run_dir` has done all the steps `cfg` asks of it. A finished
+/// stage is not even opened for training, which matters for the stages that encode the whole
+/// dataset before their first step.
+pub fn stage_finished(cfg: &RunConfig, run_dir: &Path, stage: &str) -> Result<bool> {
+    let dir = run_dir.join(stage);
+    let steps = match stage {
+        "vae" => cfg.vae.train.steps,
+        "bc" => cfg.bc.train.steps,
+        "vq" => cfg.vq.train.steps,
+        stage::PRIOR | stage::GOAL_PRIOR => cfg.prior_config(stage).train.steps,
+        // The Q stage keeps its weights in checkpoint directories, not in best.safetensors.
+        stage::Q => return Ok(crate::train::read_state(&dir)?.is_some_and(|s| s.step >= cfg.q.steps)),
+        // An incomplete or damaged set fails to open; building it again resumes or explains.
+        stage::SUPPORT => return Ok(SupportSet::open(&dir).is_ok()),
+        other => unreachable!("unknown stage {other}"),
+    };
+    let state = crate::train::read_state(&dir)?;
+    Ok(state.is_some_and(|s| s.step >= steps) && dir.join(files::BEST).is_file())
+}
+
+/// Trains (or resumes) one stage of the run.
+fn train_stage(cfg: &RunConfig, dataset: &Dataset, run: &RunDir, stage: &str, report: &mut dyn FnMut(&Progress)) -> Result<()> {
+    let dir = run.stage(stage)?;
+    match stage {
+        "vae" => drop(train_vae(dataset, &cfg.vae, &dir, report)?),
+        "bc" => drop(train_bc(dataset, &cfg.bc, &dir, report)?),
+        "vq" => drop(train_vq(dataset, &cfg.vq, &dir, report)?),
+        stage::SUPPORT => {
+            let vae = trained_vae(cfg, run.root())?;
+            // The bar shows the generation rate where the other stages show their loss.
+            let mut shown = |p: &SupportProgress| {
+                report(&Progress {
+                    step: p.done as u64,
+                    steps: p.total as u64,
+                    loss: p.latents_per_s,
+                    val: None,
+                })
+            };
+            let prior = match cfg.algo {
+                Algo::Ldcq => Some(trained_prior(cfg, run.root(), stage::PRIOR)?),
+                _ => None,
+            };
+            let source = match &prior {
+                Some(prior) => SupportSource::Diffusion(prior, &cfg.q.support.sampler),
+                None => SupportSource::GaussianPrior(&vae),
+            };
+            drop(build_support(dataset, &vae, &source, &cfg.q, &dir, &mut shown)?)
+        }
+        stage::Q => {
+            let vae = trained_vae(cfg, run.root())?;
+            let mut support = SupportSet::open(&run.root().join(stage::SUPPORT))?;
+            drop(train_q(dataset, &vae, &mut support, &cfg.q, &dir, report)?)
+        }
+        stage::PRIOR | stage::GOAL_PRIOR => {
+            let vae = trained_vae(cfg, run.root())?;
+            drop(train_prior(dataset, &vae, cfg.prior_config(stage), &dir, report)?)
+        }
+        other => unreachable!("unknown stage {other}"),
+    }
+    Ok(())
 }
 
 /// Trains one prior stage into an existing run that has a trained VAE (`skillrl train prior`).
@@ -466,6 +613,11 @@ pub fn train_prior_stage(
     let dir = run.stage(name)?;
     train_prior(&dataset, &vae, cfg.prior_config(name), &dir, &mut |p| progress(name, p))?;
     Ok((run, name))
+}
+
+/// A config as JSON, for comparing stage inputs.
+fn to_json<T: Serialize>(value: &T) -> serde_json::Value {
+    serde_json::to_value(value).expect("a config serialises to JSON")
 }
 
 /// The best weights of a trained stage, or an error that says how to get them.

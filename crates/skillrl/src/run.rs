@@ -91,7 +91,7 @@ fn to_toml<C: Serialize>(config: &C) -> Result<String> {
 /// Reads and parses a TOML file, naming the file and the problem on failure.
 pub fn read_toml<C: DeserializeOwned>(path: &Path) -> Result<C> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    toml::from_str(&text).map_err(|e| bad_toml(path, e))
+    toml::from_str(&text).map_err(|e| bad_toml(&path.display().to_string(), e))
 }
 
 /// Reads a partial config: the keys the file sets, over `C::default()` for every key it omits,
@@ -104,10 +104,16 @@ pub fn read_toml_over_default<C: Default + Serialize + DeserializeOwned>(path: &
 /// Reads a partial config over `base`: the keys the file sets, `base`'s values for the rest.
 pub fn read_toml_over<C: Serialize + DeserializeOwned>(path: &Path, base: &C) -> Result<C> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let user: toml::Table = toml::from_str(&text).map_err(|e| bad_toml(path, e))?;
+    parse_toml_over(&text, base, &path.display().to_string())
+}
+
+/// Parses a partial config `text` over `base`, as [`read_toml_over`]; `origin` names the text in
+/// errors (a file path, or a preset's name).
+pub fn parse_toml_over<C: Serialize + DeserializeOwned>(text: &str, base: &C, origin: &str) -> Result<C> {
+    let user: toml::Table = toml::from_str(text).map_err(|e| bad_toml(origin, e))?;
     let mut merged = toml::Table::try_from(base).expect("a config serialises to a TOML table");
     merge(&mut merged, user);
-    merged.try_into().map_err(|e| bad_toml(path, e))
+    merged.try_into().map_err(|e| bad_toml(origin, e))
 }
 
 fn merge(base: &mut toml::Table, over: toml::Table) {
@@ -121,9 +127,9 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
-fn bad_toml(path: &Path, e: toml::de::Error) -> Error {
+fn bad_toml(origin: &str, e: toml::de::Error) -> Error {
     Error::config(
-        format!("{}: {}", path.display(), e.message()),
+        format!("{origin}: {}", e.message()),
         "correct the value named above; unknown keys are rejected, so check the spelling",
     )
 }

@@ -155,6 +155,18 @@ pub struct Progress {
     pub val: Option<f64>,
 }
 
+impl Progress {
+    /// Progress of work without a loss (data generation, evaluation): `done` of `total`.
+    pub fn count(done: u64, total: u64) -> Progress {
+        Progress {
+            step: done,
+            steps: total,
+            loss: f64::NAN,
+            val: None,
+        }
+    }
+}
+
 /// File names inside a stage directory.
 pub mod files {
     /// Loop position.

@@ -1,0 +1,117 @@
+//! The run configs shipped in `configs/`, built into the library so that `skillrl run` works from
+//! any directory. A preset is a partial [`UserConfig`] over the defaults, chosen by name and task:
+//! `<preset>-<task>.toml`, else `<preset>-<family>.toml` (the family is the task id's first word,
+//! `maze2d`); the `default` preset drops the prefix (`maze2d.toml`).
+
+use crate::error::{Error, Result};
+use crate::pipeline::UserConfig;
+
+/// The preset a run uses when it names none.
+pub const DEFAULT: &str = "default";
+
+/// Every shipped config file, by name.
+const FILES: &[(&str, &str)] = &[
+    ("maze2d.toml", include_str!("../../../configs/maze2d.toml")),
+    ("cpu-maze2d.toml", include_str!("../../../configs/cpu-maze2d.toml")),
+    ("quick-maze2d.toml", include_str!("../../../configs/quick-maze2d.toml")),
+];
+
+/// A preset resolved for a task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Preset {
+    /// The preset's name (`default`, `cpu`, `quick`).
+    pub name: String,
+    /// The file it came from, e.g. `configs/quick-maze2d.toml`.
+    pub file: String,
+    /// The config: the file's keys over the defaults.
+    pub config: UserConfig,
+}
+
+/// The preset names that exist for some task.
+pub fn names() -> Vec<&'static str> {
+    let mut names: Vec<&str> = FILES
+        .iter()
+        .map(|(file, _)| match file.split_once('-') {
+            Some((prefix, _)) => prefix,
+            None => DEFAULT,
+        })
+        .collect();
+    names.sort_unstable();
+    names.dedup();
+    names
+}
+
+/// The preset `name` for `task`, or an error that lists what exists.
+pub fn lookup(name: &str, task: &str) -> Result<Preset> {
+    let family = task.split('-').next().unwrap_or(task);
+    let candidates: Vec<String> = [task, family]
+        .iter()
+        .map(|stem| {
+            if name == DEFAULT {
+                format!("{stem}.toml")
+            } else {
+                format!("{name}-{stem}.toml")
+            }
+        })
+        .collect();
+    let found = candidates.iter().find_map(|c| FILES.iter().find(|(file, _)| file == c));
+    let Some((file, text)) = found else {
+        return Err(Error::config(
+            format!(
+                "there is no `{name}` preset for {task} (looked for configs/{})",
+                candidates.join(", configs/")
+            ),
+            format!(
+                "use one of the presets {} on a maze2d task, or pass --config FILE",
+                names().join(", ")
+            ),
+        ));
+    };
+    let file = format!("configs/{file}");
+    let config = crate::run::parse_toml_over(text, &UserConfig::default(), &file)?;
+    Ok(Preset {
+        name: name.to_string(),
+        file,
+        config,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_shipped_preset_parses_and_validates_for_each_maze() {
+        for name in names() {
+            for task in ["maze2d-umaze-v1", "maze2d-medium-v1", "maze2d-large-v1"] {
+                let preset = lookup(name, task).unwrap();
+                assert!(preset.file.ends_with("maze2d.toml"), "{}", preset.file);
+                // Every stage the presets configure must pass its own checks.
+                let c = &preset.config;
+                c.vae.validate().unwrap();
+                c.prior.validate().unwrap();
+                c.goal_prior.validate().unwrap();
+                c.q.validate().unwrap();
+                c.bc.train.validate().unwrap();
+            }
+        }
+        assert_eq!(names(), vec!["cpu", DEFAULT, "quick"]);
+    }
+
+    #[test]
+    fn a_preset_overrides_only_the_keys_it_sets() {
+        let quick = lookup("quick", "maze2d-umaze-v1").unwrap().config;
+        let default = UserConfig::default();
+        assert_ne!(quick.vae.train.steps, default.vae.train.steps);
+        // The quick file does not touch the VAE's β, so it keeps the library's value.
+        assert_eq!(quick.vae.model.beta, default.vae.model.beta);
+    }
+
+    #[test]
+    fn an_unknown_preset_or_family_names_the_files_it_looked_for() {
+        let err = lookup("fast", "maze2d-umaze-v1").unwrap_err().to_string();
+        assert!(err.contains("configs/fast-maze2d.toml") && err.contains("quick"), "{err}");
+        let err = lookup("quick", "antmaze-large-diverse-v2").unwrap_err().to_string();
+        assert!(err.contains("configs/quick-antmaze.toml"), "{err}");
+    }
+}

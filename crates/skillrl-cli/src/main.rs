@@ -523,10 +523,11 @@ fn run_experiment(args: RunArgs) -> Result<()> {
         }
         println!("{}", outcome.run_dir.display());
         for s in &outcome.stages {
-            let took = if s.skipped {
-                "done before".to_string()
-            } else {
-                format!("{:.1} s", s.seconds)
+            let reused = outcome.reused.iter().find(|(name, _)| *name == s.name);
+            let took = match reused {
+                Some((_, from)) => format!("reused from {}", from.display()),
+                None if s.skipped => "done before".to_string(),
+                None => format!("{:.1} s", s.seconds),
             };
             println!("  {:<12} {took}", s.name);
         }

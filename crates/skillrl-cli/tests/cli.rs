@@ -217,7 +217,7 @@ fn run_then_report() {
     std::fs::write(d.join("tiny.toml"), tiny).unwrap();
     let run = [
         "run",
-        "ldcq,bc",
+        "ldcq,ldcp,bc",
         "--task",
         "maze2d-umaze-v1",
         "--config",
@@ -234,8 +234,10 @@ fn run_then_report() {
     );
     assert!(out.contains("maze2d-umaze-v1      ldcq      normalized"), "{out}");
     assert!(out.contains("published: bc 3.8"), "{out}");
+    // LDCP takes LDCQ's VAE and prior instead of training its own.
+    assert_eq!(out.matches("reused from runs/ldcq-maze2d-umaze-v1-tiny-s0").count(), 2, "{out}");
     let again = ok(d, &run);
-    assert_eq!(again.matches("done before").count(), 4 + 1 + 2, "{again}");
+    assert_eq!(again.matches("done before").count(), 5 + 3 + 2, "{again}");
 
     let err = fails(d, &["run", "ldcq", "--task", "maze2d-umaze-v1", "--preset", "fast"]);
     assert!(err.contains("no `fast` preset") && err.contains("quick"), "{err}");

@@ -507,6 +507,19 @@ fn train_once(net: Mlp, opt: &mut Optimizer) {
 }
 
 #[test]
+fn equal_weights_give_equal_checkpoint_bytes() {
+    // burn's safetensors metadata comes from a hash map with a random order per map; the saved
+    // header is sorted so that runs can be compared by file hash.
+    let net = mlp(1, &MlpConfig::new(4, vec![8], 2));
+    let first = checkpoint::to_bytes(&net).unwrap();
+    for _ in 0..8 {
+        assert_eq!(checkpoint::to_bytes(&net).unwrap(), first);
+    }
+    let header = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+    assert_eq!((8 + header) % 8, 0, "the data section starts 8-byte aligned");
+}
+
+#[test]
 fn checkpoint_that_does_not_fit_names_file_parameter_and_shapes() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("policy.safetensors");

@@ -19,15 +19,35 @@ use crate::error::{Error, Result};
 const SHAPE_FIX: &str = "load the checkpoint into a model built with the same config (layer widths, input and \
      output dimensions) as the run that saved it, or point to the checkpoint of this config";
 
-/// The safetensors bytes of `module`'s parameters.
+/// The safetensors bytes of `module`'s parameters: equal weights give equal bytes.
 pub fn to_bytes<M: Module>(module: &M) -> Result<Vec<u8>> {
+    let bug = |e: &dyn std::fmt::Display| Error::config(format!("cannot serialise the model to safetensors: {e}"), "report this as a bug");
     let mut store = SafetensorsStore::from_bytes(None);
-    module
-        .save_into(&mut store)
-        .map_err(|e| Error::config(format!("cannot serialise the model to safetensors: {e}"), "report this as a bug"))?;
-    store
-        .get_bytes()
-        .map_err(|e| Error::config(format!("cannot serialise the model to safetensors: {e}"), "report this as a bug"))
+    module.save_into(&mut store).map_err(|e| bug(&e))?;
+    let bytes = store.get_bytes().map_err(|e| bug(&e))?;
+    canonical_header(bytes).map_err(|e| bug(&e))
+}
+
+/// Rewrites a safetensors header with its keys sorted. burn writes its `__metadata__` from a
+/// hash map, so two saves of the same weights differ in byte order, which would make checkpoints
+/// useless for comparing runs by hash. The data section, and the offsets into it, are untouched.
+fn canonical_header(bytes: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
+    let len = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+        .ok_or("no header length")?;
+    let header = bytes.get(8..8 + len).ok_or("header past the end")?;
+    // A BTreeMap at every level sorts the keys whatever serde_json's features.
+    type Sorted = std::collections::BTreeMap<String, serde_json::Value>;
+    let parsed: std::collections::BTreeMap<String, Sorted> = serde_json::from_slice(header).map_err(|e| e.to_string())?;
+    let mut text = serde_json::to_vec(&parsed).map_err(|e| e.to_string())?;
+    // The format pads the header with spaces so that the data starts 8-byte aligned.
+    text.resize(text.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - len);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + len..]);
+    Ok(out)
 }
 
 /// Writes `module`'s parameters to `path` (safetensors), creating the parent directory if needed.

@@ -66,11 +66,11 @@ struct RunArgs {
     #[arg(long)]
     task: String,
     /// A shipped preset: `default` (the reference's settings), `cpu` (about an hour on 2 cores) or
-    /// `quick` (minutes).
-    #[arg(long, default_value = skillrl::preset::DEFAULT, conflicts_with = "config")]
-    preset: String,
-    /// A TOML file with the run's settings (any section of a run's config.toml); omitted keys
-    /// keep their defaults. Replaces the preset.
+    /// `quick` (minutes) [default: default, unless --config is given alone].
+    #[arg(long)]
+    preset: Option<String>,
+    /// A TOML file with the run's settings (any section of a run's config.toml): over --preset if
+    /// one is given, else over the library's defaults. Runs are named by its stem.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Seed of every training stage.
@@ -92,6 +92,10 @@ struct RunArgs {
     /// Evaluation seed (resets and policy randomness).
     #[arg(long, default_value_t = skillrl::experiment::EVAL_SEED)]
     eval_seed: u64,
+    /// Other run directories, comma-separated, whose finished stages are reused (hard-linked)
+    /// where they have the same inputs: a variant of the prior trains on an existing VAE.
+    #[arg(long, value_delimiter = ',')]
+    share: Vec<PathBuf>,
 }
 
 #[derive(Args)]
@@ -498,16 +502,17 @@ fn run_experiment(args: RunArgs) -> Result<()> {
     let mut outcomes = Vec::new();
     for &algo in &args.algos {
         let mut exp = Experiment::new(algo, &args.task);
-        exp.config = match &args.config {
-            Some(path) => ConfigSource::File(path.clone()),
-            None => ConfigSource::Preset(args.preset.clone()),
+        exp.config = ConfigSource {
+            preset: args.preset.clone(),
+            file: args.config.clone(),
         };
         exp.seed = args.seed;
         exp.dataset = args.dataset.clone();
         exp.out = args.out.clone();
         exp.from = args.from.clone();
         // Runs of one call share the stages they have in common (one VAE for LDCQ and LDCP, say).
-        exp.share = outcomes.iter().map(|o: &Outcome| o.run_dir.clone()).collect();
+        exp.share = args.share.clone();
+        exp.share.extend(outcomes.iter().map(|o: &Outcome| o.run_dir.clone()));
         exp.eval.episodes = args.episodes;
         exp.eval.seed = args.eval_seed;
         let mut bars = StageBars::default();

@@ -212,6 +212,7 @@ fn run_then_report() {
     let tiny = "[vae.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vae.train]\nsteps = 4\nbatch_size = 8\n\
                 [bc]\nhidden = 16\n[bc.train]\nsteps = 4\nbatch_size = 16\n\
                 [prior]\nstride = 4\n[prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[prior.train]\nsteps = 3\nbatch_size = 16\n\
+                [goal_prior]\nstride = 4\n[goal_prior.model]\nwidths = [16, 8]\nembed = 16\ntime_features = 8\n[goal_prior.train]\nsteps = 3\nbatch_size = 16\n\
                 [q]\nsteps = 3\nlog_every = 1\nbatch_size = 8\nstride = 4\n[q.support]\nsamples = 4\n\
                 [skill_policy]\nreplan_every = 4\n[sampling]\nsamples = 3\n";
     std::fs::write(d.join("tiny.toml"), tiny).unwrap();
@@ -238,6 +239,11 @@ fn run_then_report() {
     assert_eq!(out.matches("reused from runs/ldcq-maze2d-umaze-v1-tiny-s0").count(), 2, "{out}");
     let again = ok(d, &run);
     assert_eq!(again.matches("done before").count(), 5 + 3 + 2, "{again}");
+
+    // A later call reuses the stages of the runs it is pointed at.
+    let ldgc = [&run[..1], &["ldgc"], &run[2..], &["--share", "runs/ldcq-maze2d-umaze-v1-tiny-s0"]].concat();
+    let out = ok(d, &ldgc);
+    assert!(out.contains("vae          reused from runs/ldcq-maze2d-umaze-v1-tiny-s0"), "{out}");
 
     let err = fails(d, &["run", "ldcq", "--task", "maze2d-umaze-v1", "--preset", "fast"]);
     assert!(err.contains("no `fast` preset") && err.contains("quick"), "{err}");

@@ -31,29 +31,53 @@ pub const DATASET_SEED: u64 = 0;
 /// every training seed, and distinct from the training seeds 0, 1, 2.
 pub const EVAL_SEED: u64 = 100;
 
-/// Where a run's config comes from.
-#[derive(Debug, Clone, PartialEq)]
-pub enum ConfigSource {
-    /// A shipped preset by name (see [`preset`]).
-    Preset(String),
-    /// A TOML file with a partial config over the defaults.
-    File(PathBuf),
+/// Where a run's config comes from: a shipped preset, a file of settings, or a file over a
+/// preset (the preset's values for every key the file leaves out).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ConfigSource {
+    /// A shipped preset by name (see [`preset`]); with neither this nor a file, the default one.
+    pub preset: Option<String>,
+    /// A TOML file with a partial config: over the preset if one is named, else over the
+    /// library's defaults.
+    pub file: Option<PathBuf>,
 }
 
 impl ConfigSource {
-    /// The name runs of this config are called by: the preset's name or the file's stem.
+    /// A shipped preset.
+    pub fn preset(name: &str) -> ConfigSource {
+        ConfigSource {
+            preset: Some(name.to_string()),
+            file: None,
+        }
+    }
+
+    /// A file over the library's defaults.
+    pub fn file(path: impl Into<PathBuf>) -> ConfigSource {
+        ConfigSource {
+            preset: None,
+            file: Some(path.into()),
+        }
+    }
+
+    /// The name runs of this config are called by: the file's stem, else the preset's name.
     pub fn label(&self) -> String {
-        match self {
-            ConfigSource::Preset(name) => name.clone(),
-            ConfigSource::File(path) => path.file_stem().map_or("config".into(), |s| s.to_string_lossy().into_owned()),
+        match (&self.file, &self.preset) {
+            (Some(path), _) => path.file_stem().map_or("config".into(), |s| s.to_string_lossy().into_owned()),
+            (None, Some(name)) => name.clone(),
+            (None, None) => preset::DEFAULT.to_string(),
         }
     }
 
     /// The user's config for `task`.
     fn load(&self, task: &str) -> Result<UserConfig> {
-        match self {
-            ConfigSource::Preset(name) => Ok(preset::lookup(name, task)?.config),
-            ConfigSource::File(path) => crate::run::read_toml_over_default(path),
+        let base = match (&self.preset, &self.file) {
+            (Some(name), _) => preset::lookup(name, task)?.config,
+            (None, Some(_)) => UserConfig::default(),
+            (None, None) => preset::lookup(preset::DEFAULT, task)?.config,
+        };
+        match &self.file {
+            Some(path) => crate::run::read_toml_over(path, &base),
+            None => Ok(base),
         }
     }
 }
@@ -169,7 +193,7 @@ impl Experiment {
         Experiment {
             algo,
             task: task.to_string(),
-            config: ConfigSource::Preset(preset::DEFAULT.into()),
+            config: ConfigSource::default(),
             seed: 0,
             dataset: None,
             data_dir: PathBuf::from("data"),
@@ -436,4 +460,31 @@ pub fn read_eval(run_dir: &Path) -> Result<EvalRecord> {
             "the file is damaged: rerun its `skillrl run` with --from eval",
         )
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::diffusion::schedule::AlphaBarMode;
+
+    #[test]
+    fn a_file_over_a_preset_keeps_the_presets_other_keys() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("reference-schedule.toml");
+        std::fs::write(&file, "[prior.schedule]\nmode = \"reference\"\nzero_terminal_snr = false\n").unwrap();
+        let quick = preset::lookup("quick", "maze2d-umaze-v1").unwrap().config;
+        let over = ConfigSource {
+            preset: Some("quick".into()),
+            file: Some(file.clone()),
+        };
+        let cfg = over.load("maze2d-umaze-v1").unwrap();
+        assert_eq!(cfg.prior.schedule.mode, AlphaBarMode::Reference);
+        assert_eq!(cfg.prior.train, quick.prior.train);
+        assert_eq!(cfg.vae, quick.vae);
+        assert_eq!(over.label(), "reference-schedule");
+        // The file alone sits over the library's defaults.
+        let alone = ConfigSource::file(&file).load("maze2d-umaze-v1").unwrap();
+        assert_eq!(alone.vae, UserConfig::default().vae);
+        assert_eq!(ConfigSource::default().label(), "default");
+    }
 }

@@ -25,7 +25,7 @@ fn experiment(dir: &Path, algo: Algo, config: &str) -> Experiment {
     let path = dir.join(format!("{}.toml", algo.name()));
     std::fs::write(&path, config).unwrap();
     let mut exp = Experiment::new(algo, "maze2d-umaze-v1");
-    exp.config = ConfigSource::File(path);
+    exp.config = ConfigSource::file(path);
     exp.data_dir = dir.join("data");
     exp.generate_rows = Some(3000);
     exp.out = Some(dir.join(algo.name()));

@@ -4,26 +4,26 @@
 //! - `denoiser_forward`: one network evaluation for all 5000 latents, through the shared
 //!   condition/time terms vs the plain per-sample call on repeated rows (what the reference does);
 //! - `prior_sample`: a whole draw of the 5000 latents with the reference's DDPM (100 steps + 5
-//!   extra), DDIM with 10 steps and DPM-Solver++(2M) with 10 steps. Latents/s = 5000 / time.
+//!   extra), DDIM with 10 steps and DPM-Solver++(2M) with 10 steps. Latents/s = 5000 / time;
+//!   the throughput criterion prints is in FLOPs (bench/peer/README.md).
 
 use std::hint::black_box;
 
-use criterion::{Criterion, criterion_group, criterion_main};
-use skillrl::diffusion::{Bound, DenoiserConfig, LatentPrior, SamplerConfig, SamplerKind, Schedule, ScheduleConfig, X0Predictor};
-use skillrl::nn::{self, Module, Tensor};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use skillrl::diffusion::{Bound, SamplerConfig, SamplerKind, X0Predictor};
+use skillrl::nn::{self, Tensor};
 use skillrl::rng;
 
-const STATES: usize = 100;
-const SAMPLES: usize = 50;
-const Z: usize = 16;
-const S: usize = 4;
+#[path = "setup/prior.rs"]
+mod prior_setup;
+
+use prior_setup::{DenoiserMacs, S, SAMPLES, STATES, Z};
 
 fn denoiser_forward(c: &mut Criterion) {
     let device = nn::device();
-    let net = nn::init_seeded(&device, 0, |d| DenoiserConfig::default().init(Z, S, d).unwrap()).no_grad();
-    let mut r = rng::seeded(1);
-    let states = nn::standard_normal::<2>(&mut r, [STATES, S], &device);
-    let z = nn::standard_normal::<2>(&mut r, [STATES * SAMPLES, Z], &device);
+    let net = prior_setup::denoiser(&device);
+    let states = prior_setup::states(&device);
+    let z = nn::standard_normal::<2>(&mut rng::seeded(1), [STATES * SAMPLES, Z], &device);
     let mut group = c.benchmark_group("denoiser_forward_100x50");
     group.sample_size(20);
     group.bench_function("shared_conditioning", |b| {
@@ -46,9 +46,9 @@ fn denoiser_forward(c: &mut Criterion) {
 
 fn prior_sample(c: &mut Criterion) {
     let device = nn::device();
-    let net = nn::init_seeded(&device, 0, |d| DenoiserConfig::default().init(Z, S, d).unwrap()).no_grad();
-    let prior = LatentPrior::new(net, Schedule::new(&ScheduleConfig::default()).unwrap());
-    let states = nn::standard_normal::<2>(&mut rng::seeded(2), [STATES, S], &device);
+    let prior = prior_setup::prior(&device);
+    let states = prior_setup::states(&device);
+    let macs = DenoiserMacs::reference();
     let samplers = [
         ("ddpm100_extra5", SamplerConfig::default()),
         (
@@ -73,6 +73,7 @@ fn prior_sample(c: &mut Criterion) {
     let mut group = c.benchmark_group("prior_sample_100x50");
     group.sample_size(10);
     for (name, sampler) in samplers {
+        group.throughput(Throughput::Elements(macs.sample_flops(sampler.evaluations(prior.schedule()))));
         group.bench_function(name, |b| {
             b.iter(|| {
                 let mut rngs: Vec<_> = (0..STATES as u64).map(rng::seeded).collect();

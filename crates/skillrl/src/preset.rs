@@ -1,7 +1,8 @@
 //! The run configs shipped in `configs/`, built into the library so that `skillrl run` works from
 //! any directory. A preset is a partial [`UserConfig`] over the defaults, chosen by name and task:
-//! `<preset>-<task>.toml`, else `<preset>-<family>.toml` (the family is the task id's first word,
-//! `maze2d`); the `default` preset drops the prefix (`maze2d.toml`).
+//! `<preset>-<family>.toml` (the family is the task id's first word, `maze2d`), then
+//! `<preset>-<task>.toml` over it for what one task needs differently; the `default` preset drops
+//! the prefix (`maze2d.toml`, `maze2d-large-v1.toml`).
 
 use crate::error::{Error, Result};
 use crate::pipeline::UserConfig;
@@ -21,20 +22,25 @@ const FILES: &[(&str, &str)] = &[
 pub struct Preset {
     /// The preset's name (`default`, `cpu`, `quick`).
     pub name: String,
-    /// The file it came from, e.g. `configs/quick-maze2d.toml`.
-    pub file: String,
-    /// The config: the file's keys over the defaults.
+    /// The files it came from, the later over the earlier, e.g. `configs/quick-maze2d.toml`.
+    pub files: Vec<String>,
+    /// The config: the files' keys over the defaults.
     pub config: UserConfig,
 }
 
+/// The task families presets are written for (a task id's first word).
+const FAMILIES: &[&str] = &["maze2d"];
+
 /// The preset names that exist for some task.
 pub fn names() -> Vec<&'static str> {
-    let mut names: Vec<&str> = FILES
+    names_in(FILES)
+}
+
+fn names_in(files: &[(&'static str, &str)]) -> Vec<&'static str> {
+    let mut names: Vec<&str> = files
         .iter()
-        .map(|(file, _)| match file.split_once('-') {
-            Some((prefix, _)) => prefix,
-            None => DEFAULT,
-        })
+        .filter_map(|(file, _)| FAMILIES.iter().find_map(|f| file.find(f).map(|at| &file[..at])))
+        .map(|prefix| prefix.strip_suffix('-').unwrap_or(DEFAULT))
         .collect();
     names.sort_unstable();
     names.dedup();
@@ -43,8 +49,12 @@ pub fn names() -> Vec<&'static str> {
 
 /// The preset `name` for `task`, or an error that lists what exists.
 pub fn lookup(name: &str, task: &str) -> Result<Preset> {
+    lookup_in(FILES, name, task)
+}
+
+fn lookup_in(shipped: &[(&'static str, &str)], name: &str, task: &str) -> Result<Preset> {
     let family = task.split('-').next().unwrap_or(task);
-    let candidates: Vec<String> = [task, family]
+    let candidates: Vec<String> = [family, task]
         .iter()
         .map(|stem| {
             if name == DEFAULT {
@@ -54,8 +64,14 @@ pub fn lookup(name: &str, task: &str) -> Result<Preset> {
             }
         })
         .collect();
-    let found = candidates.iter().find_map(|c| FILES.iter().find(|(file, _)| file == c));
-    let Some((file, text)) = found else {
+    let mut config = UserConfig::default();
+    let mut files = Vec::new();
+    for (file, text) in candidates.iter().filter_map(|c| shipped.iter().find(|(file, _)| file == c)) {
+        let file = format!("configs/{file}");
+        config = crate::run::parse_toml_over(text, &config, &file)?;
+        files.push(file);
+    }
+    if files.is_empty() {
         return Err(Error::config(
             format!(
                 "there is no `{name}` preset for {task} (looked for configs/{})",
@@ -63,15 +79,13 @@ pub fn lookup(name: &str, task: &str) -> Result<Preset> {
             ),
             format!(
                 "use one of the presets {} on a maze2d task, or pass --config FILE",
-                names().join(", ")
+                names_in(shipped).join(", ")
             ),
         ));
-    };
-    let file = format!("configs/{file}");
-    let config = crate::run::parse_toml_over(text, &UserConfig::default(), &file)?;
+    }
     Ok(Preset {
         name: name.to_string(),
-        file,
+        files,
         config,
     })
 }
@@ -85,7 +99,7 @@ mod tests {
         for name in names() {
             for task in ["maze2d-umaze-v1", "maze2d-medium-v1", "maze2d-large-v1"] {
                 let preset = lookup(name, task).unwrap();
-                assert!(preset.file.ends_with("maze2d.toml"), "{}", preset.file);
+                assert!(preset.files[0].ends_with("maze2d.toml"), "{:?}", preset.files);
                 // Every stage the presets configure must pass its own checks.
                 let c = &preset.config;
                 c.vae.validate().unwrap();
@@ -105,6 +119,21 @@ mod tests {
         assert_ne!(quick.vae.train.steps, default.vae.train.steps);
         // The quick file does not touch the VAE's β, so it keeps the library's value.
         assert_eq!(quick.vae.model.beta, default.vae.model.beta);
+    }
+
+    #[test]
+    fn a_task_file_layers_over_its_family_file() {
+        let shipped = [
+            ("quick-maze2d.toml", "[vae.train]\nsteps = 10\nbatch_size = 4\n"),
+            ("quick-maze2d-large-v1.toml", "[vae.train]\nsteps = 20\n"),
+            ("maze2d.toml", ""),
+        ];
+        let large = lookup_in(&shipped, "quick", "maze2d-large-v1").unwrap();
+        assert_eq!(large.files, ["configs/quick-maze2d.toml", "configs/quick-maze2d-large-v1.toml"]);
+        assert_eq!((large.config.vae.train.steps, large.config.vae.train.batch_size), (20, 4));
+        let umaze = lookup_in(&shipped, "quick", "maze2d-umaze-v1").unwrap();
+        assert_eq!(umaze.config.vae.train.steps, 10);
+        assert_eq!(names_in(&shipped), [DEFAULT, "quick"]);
     }
 
     #[test]

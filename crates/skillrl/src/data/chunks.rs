@@ -33,9 +33,9 @@
 //! [`ChunkSpec::terminal_windows`] (on by default) adds, for every episode that ends in a true
 //! terminal at row e and has at least H rows, one extra window with start t = e−H+1. Its H
 //! actions end at the terminal row, and it is **done** ([`Chunks::done`]): the Q target is R
-//! alone. Its outcome s_{t+H} is not in the data. As a placeholder, [`Chunks::outcome_state`]
+//! alone. Its outcome s_{t+H} is not in the data. As a stand-in, [`Chunks::outcome_state`]
 //! (and `state(i, H)`, and [`Chunks::gather`]) repeats s_e, the terminal row's observation.
-//! The placeholder must be masked wherever an outcome is used (the Q bootstrap, a state decoder's
+//! The stand-in must be masked wherever an outcome is used (the Q bootstrap, a state decoder's
 //! target). This extra window is not aligned to the stride. Timeouts and a trailing unflagged run
 //! never produce done windows. Maze2d, the first user, has no terminals, so every chunk
 //! bootstraps there.
@@ -390,7 +390,7 @@ impl<'a> Chunks<'a> {
         if k == self.horizon && self.dones[i] { t + k - 1 } else { t + k }
     }
 
-    /// State s_{t+k} of chunk `i`, for k in 0..=H. For a done chunk, k = H gives the placeholder
+    /// State s_{t+k} of chunk `i`, for k in 0..=H. For a done chunk, k = H gives the stand-in
     /// s_{t+H−1} (see the module docs).
     pub fn state(&self, i: usize, k: usize) -> &'a [f32] {
         self.data.observations().row(self.state_row(i, k))
@@ -408,7 +408,7 @@ impl<'a> Chunks<'a> {
         self.state(i, 0)
     }
 
-    /// s_{t+H}, the state the chunk's actions lead to. It is a placeholder when [`Chunks::done`].
+    /// s_{t+H}, the state the chunk's actions lead to. It is a stand-in when [`Chunks::done`].
     pub fn outcome_state(&self, i: usize) -> &'a [f32] {
         self.state(i, self.horizon)
     }
@@ -437,7 +437,7 @@ impl<'a> Chunks<'a> {
     }
 
     /// Whether the chunk's last action ended the episode with a true terminal: then the Q target
-    /// does not bootstrap, and the outcome state is a placeholder.
+    /// does not bootstrap, and the outcome state is a stand-in.
     pub fn done(&self, i: usize) -> bool {
         self.dones[i]
     }
@@ -555,7 +555,7 @@ pub struct ChunkBatch {
     pub act_dim: usize,
     /// Floats per goal (0 without goals).
     pub goal_dim: usize,
-    /// B × (H+1) × obs_dim: s_t..=s_{t+H} per chunk (a done chunk's last state is a placeholder).
+    /// B × (H+1) × obs_dim: s_t..=s_{t+H} per chunk (a done chunk's last state is a stand-in).
     pub states: Vec<f32>,
     /// B × H × act_dim: a_t..a_{t+H−1} per chunk.
     pub actions: Vec<f32>,

@@ -97,7 +97,7 @@ pub struct QBatch {
     pub discounts: Vec<f32>,
     /// Whether the chunk ended the episode (no bootstrap), `[B]`.
     pub dones: Vec<bool>,
-    /// s_{t+H}, `[B, S]` (any finite placeholder where done).
+    /// s_{t+H}, `[B, S]` (any finite stand-in where done).
     pub next_states: Vec<f32>,
     /// Candidate latents at each next state, `[B, n, Z]`.
     pub support: Vec<f32>,

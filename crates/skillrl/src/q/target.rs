@@ -42,7 +42,7 @@ pub struct SupportTargets {
 /// The TD targets of a batch of B samples from the target nets' scores on the support sets:
 /// `q_targ[j]` is Q_j^targ(s'_i, z_ik) row-major `[B, n]`. `rewards`, `discounts` and `dones`
 /// have B entries each. A done sample's target is its reward alone, whatever the scores (its
-/// next state is a placeholder; reference-spec §9 item 6, `data::chunks`).
+/// next state is a stand-in; reference-spec §9 item 6, `data::chunks`).
 ///
 /// # Panics
 /// On inconsistent lengths or n = 0 (a caller bug; the learner checks its batch first).

@@ -47,14 +47,14 @@ impl VaeStageConfig {
         validate_chunking(self.model.horizon, self.stride, self.val_fraction)
     }
 
-    /// The chunks the VAE trains on: no terminal windows, whose outcome state is a placeholder.
+    /// The chunks the VAE trains on: no terminal windows, whose outcome state is a stand-in.
     pub fn chunk_spec(&self) -> ChunkSpec {
         skill_chunks(self.model.horizon, self.stride)
     }
 }
 
 /// The chunks a skill model of `horizon` trains on, one every `stride` rows: no terminal
-/// windows, whose outcome state is a placeholder.
+/// windows, whose outcome state is a stand-in.
 pub(crate) fn skill_chunks(horizon: usize, stride: usize) -> ChunkSpec {
     ChunkSpec {
         stride,

@@ -104,7 +104,7 @@ impl VqStageConfig {
         validate_chunking(self.model.horizon, self.stride, self.val_fraction)
     }
 
-    /// The chunks the model trains on: no terminal windows, whose outcome state is a placeholder.
+    /// The chunks the model trains on: no terminal windows, whose outcome state is a stand-in.
     pub fn chunk_spec(&self) -> ChunkSpec {
         skill_chunks(self.model.horizon, self.stride)
     }

@@ -6,7 +6,8 @@
 #   e.g. scripts/experiments/run_maze2d.sh quick "0 1 2" "maze2d-umaze-v1 maze2d-medium-v1 maze2d-large-v1"
 set -euo pipefail
 preset=$1; seeds=$2; tasks=$3
-bin=target/release/skillrl
+# SKILLRL_BIN: a copy of the binary, so that rebuilding during a long batch cannot change it.
+bin=${SKILLRL_BIN:-target/release/skillrl}
 for seed in $seeds; do
   for task in $tasks; do
     /usr/bin/time -f "$task seed $seed: %e s wall, %M KB max RSS" \

@@ -7,7 +7,7 @@ use burn::module::Param;
 use burn::nn::{BiGru, BiGruConfig, Linear};
 use rand::RngExt;
 use skillrl::nn::gru::{Gru, GruConfig, INPUT_CHUNK};
-use skillrl::nn::{self, Device, Tensor};
+use skillrl::nn::{self, Device, Module, Tensor};
 
 fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
@@ -252,11 +252,23 @@ fn unidirectional_three_layers_matches_reference() {
     }
 }
 
-/// burn's autodiff gradients of loss = Σ out·R + Σ h_n·S against central differences (f64) of the
+/// Autodiff gradients of loss = Σ out·R + Σ h_n·S against central differences (f64) of the
 /// reference, for the input, the initial state and a spread of weight entries in both layers and
 /// directions.
 #[test]
 fn gradients_match_finite_differences() {
+    check_gradients(Gru::forward);
+}
+
+/// The same check for the composed implementation, which `forward` uses off flex.
+#[test]
+fn composed_gradients_match_finite_differences() {
+    check_gradients(Gru::forward_composed);
+}
+
+type Forward = fn(&Gru, Tensor<3>, Option<Tensor<3>>) -> (Tensor<3>, Tensor<3>);
+
+fn check_gradients(forward: Forward) {
     let (batch, time, input, hidden) = (2, INPUT_CHUNK + 2, 3, 4);
     let reference = RefGru::random(6, input, hidden, 2, 2, 0.7);
     let x = random_vec(7, batch * time * input, 1.0);
@@ -272,7 +284,7 @@ fn gradients_match_finite_differences() {
     let gru = ours(&reference, &device);
     let xt = nn::tensor_from(&f32s(&x), [batch, time, input], &device).require_grad();
     let h0t = nn::tensor_from(&f32s(&h0), [4, batch, hidden], &device).require_grad();
-    let (out, hn) = gru.forward(xt.clone(), Some(h0t.clone()));
+    let (out, hn) = forward(&gru, xt.clone(), Some(h0t.clone()));
     let rt = nn::tensor_from(&f32s(&r), [batch, time, 2 * hidden], &device);
     let st = nn::tensor_from(&f32s(&s), [4, batch, hidden], &device);
     let l = (out * rt).sum() + (hn * st).sum();
@@ -468,4 +480,61 @@ fn matches_burns_bigru() {
     let diff = |a: Tensor<3>, b: Tensor<3>| (a - b).abs().max().into_scalar::<f32>();
     assert!(diff(ours_out, burn_out) <= 1e-5);
     assert!(diff(ours_hn, burn_hn) <= 1e-5);
+}
+
+/// The fused kernel (what `forward` runs on flex) against the composed tensor-op implementation:
+/// outputs, final states and every gradient, on an odd-sized problem, with and without h0, one
+/// and two directions; and the fused forward off autodiff equals the fused forward on it.
+#[test]
+fn fused_kernel_equals_composed() {
+    let (batch, time, input, hidden) = (5, 2 * INPUT_CHUNK + 1, 3, 7);
+    let device = nn::device();
+    let mut rng = skillrl::rng::seeded(11);
+    for (layers, bidirectional, with_h0) in [(2, true, true), (2, true, false), (3, false, true)] {
+        let dirs = if bidirectional { 2 } else { 1 };
+        let gru = init(&GruConfig::new(input, hidden, layers, bidirectional), &device);
+        let x = nn::standard_normal(&mut rng, [batch, time, input], &device).require_grad();
+        let h0 = with_h0.then(|| nn::standard_normal(&mut rng, [layers * dirs, batch, hidden], &device).require_grad());
+        let r = nn::standard_normal(&mut rng, [batch, time, dirs * hidden], &device);
+        let s = nn::standard_normal(&mut rng, [layers * dirs, batch, hidden], &device);
+        let case = format!("{layers} layers, {dirs} directions, h0 {with_h0}");
+
+        let run = |forward: Forward| {
+            let (out, hn) = forward(&gru, x.clone(), h0.clone());
+            let grads = ((out.clone() * r.clone()).sum() + (hn.clone() * s.clone()).sum()).backward();
+            let mut values = vec![
+                nn::to_vec(out),
+                nn::to_vec(hn),
+                nn::to_vec(x.grad(&grads).expect("x gets a gradient")),
+            ];
+            if let Some(h0) = &h0 {
+                values.push(nn::to_vec(h0.grad(&grads).expect("h0 gets a gradient")));
+            }
+            for layer in &gru.layers {
+                for dir in std::iter::once(&layer.fwd).chain(layer.bwd.as_ref()) {
+                    values.push(nn::to_vec(dir.w_ih.grad(&grads).expect("w_ih gets a gradient")));
+                    values.push(nn::to_vec(dir.w_hh.grad(&grads).expect("w_hh gets a gradient")));
+                    values.push(nn::to_vec(dir.b_ih.grad(&grads).expect("b_ih gets a gradient")));
+                    values.push(nn::to_vec(dir.b_hh.grad(&grads).expect("b_hh gets a gradient")));
+                }
+            }
+            values
+        };
+        let fused = run(Gru::forward);
+        let composed = run(Gru::forward_composed);
+        for (k, (a, b)) in fused.iter().zip(&composed).enumerate() {
+            assert_eq!(a.len(), b.len(), "{case}: value set {k} differs in size");
+            let worst = a.iter().zip(b).map(|(p, q)| (p - q).abs() / (1.0 + q.abs())).fold(0.0f32, f32::max);
+            assert!(worst < 2e-5, "{case}: value set {k} differs by {worst}");
+        }
+
+        let plain = gru.clone().valid();
+        let (out, _) = plain.forward(x.clone().without_autodiff(), h0.clone().map(|h| h.without_autodiff()));
+        let worst = nn::to_vec(out)
+            .iter()
+            .zip(&fused[0])
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst == 0.0, "{case}: the fused forward off autodiff differs by {worst}");
+    }
 }

@@ -40,6 +40,11 @@
 //! - tanh is computed as 2σ(2a) − 1. flex's tanh is a scalar libm call that burn's autodiff
 //!   also recomputes in the backward pass; with it the step took about 30% longer.
 //!
+//! On flex, [`Gru::forward`] goes further: each layer and direction is one custom op
+//! ([`super::gru_kernel`]) with its own backward pass, which computes the weight gradients as one
+//! matmul over all steps. The composed implementation above remains for other backends
+//! ([`Gru::forward_composed`]) and as the reference the kernel is tested against.
+//!
 //! # Layout and names
 //!
 //! Parameters are named `layers.{l}.fwd.{w_ih, w_hh, b_ih, b_hh}`, with `bwd` for the reverse
@@ -53,6 +58,8 @@ use burn::tensor::module::linear;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use super::flex::runs_on_flex;
+use super::gru_kernel;
 use crate::{Error, Result};
 
 /// Time steps per input-projection matmul (see the [module docs](self)). Measured at T = 30:
@@ -281,19 +288,53 @@ impl Gru {
     /// If `x` has T = 0 or B = 0, a feature size other than the configured input size, or `h0` a
     /// shape other than `[layers·dirs, B, H]`.
     pub fn forward(&self, x: Tensor<3>, h0: Option<Tensor<3>>) -> (Tensor<3>, Tensor<3>) {
+        self.check_input(&x, h0.as_ref());
+        if runs_on_flex(&x.device()) {
+            self.forward_fused(x, h0)
+        } else {
+            self.forward_composed(x, h0)
+        }
+    }
+
+    /// [`forward`](Self::forward) through the fused kernel of [`gru_kernel`]: one custom op per
+    /// layer and direction, flex devices only.
+    fn forward_fused(&self, x: Tensor<3>, h0: Option<Tensor<3>>) -> (Tensor<3>, Tensor<3>) {
         let [batch, time, features] = x.dims();
-        assert!(batch > 0 && time > 0, "Gru::forward: empty input of shape {:?}", x.dims());
-        assert_eq!(
-            features, self.input,
-            "Gru::forward: input has {features} features per step, the GRU expects {}",
-            self.input
-        );
+        let (dirs, hidden) = (self.directions(), self.hidden);
+        let device = x.device();
+        let initial = |row: usize| match &h0 {
+            Some(h0) => h0.clone().narrow(0, row, 1).reshape([batch, hidden]),
+            None => Tensor::zeros([batch, hidden], &device),
+        };
+        let run = |d: &GruDirection, rows: Tensor<2>, h0: Tensor<2>, reverse: bool| {
+            gru_kernel::run_direction(rows, d.w_ih.val(), d.w_hh.val(), d.b_ih.val(), d.b_hh.val(), h0, reverse)
+        };
+        let mut rows = x.swap_dims(0, 1).reshape([time * batch, features]);
+        let mut finals = Vec::with_capacity(self.layers.len() * dirs);
+        for (l, layer) in self.layers.iter().enumerate() {
+            let fwd = run(&layer.fwd, rows.clone(), initial(l * dirs), false);
+            finals.push(fwd.clone().narrow(0, (time - 1) * batch, batch));
+            rows = match &layer.bwd {
+                Some(bwd) => {
+                    let bwd = run(bwd, rows, initial(l * dirs + 1), true);
+                    finals.push(bwd.clone().narrow(0, 0, batch));
+                    Tensor::cat(vec![fwd, bwd], 1)
+                }
+                None => fwd,
+            };
+        }
+        let out = rows.reshape([time, batch, dirs * hidden]).swap_dims(0, 1);
+        (out, Tensor::stack(finals, 0))
+    }
+
+    /// [`forward`](Self::forward) composed from burn tensor ops: runs on every backend, and is
+    /// what `forward` uses where the fused kernel does not apply (e.g. CUDA). Public so that the
+    /// two can be checked against each other.
+    pub fn forward_composed(&self, x: Tensor<3>, h0: Option<Tensor<3>>) -> (Tensor<3>, Tensor<3>) {
+        self.check_input(&x, h0.as_ref());
+        let [batch, time, features] = x.dims();
         let dirs = self.directions();
         let hidden = self.hidden;
-        if let Some(h0) = &h0 {
-            let expected = [self.layers.len() * dirs, batch, hidden];
-            assert_eq!(h0.dims(), expected, "Gru::forward: h0 must be [layers·dirs, B, H]");
-        }
         let initial = |row: usize| h0.as_ref().map(|h0| h0.clone().narrow(0, row, 1).reshape([batch, hidden]));
 
         // Time-major rows (t·B + b), so that every time step is a contiguous block of rows.
@@ -328,6 +369,21 @@ impl Gru {
             }
         }
         (Tensor::stack(steps, 1), Tensor::stack(finals, 0))
+    }
+
+    /// The shape checks documented on [`forward`](Self::forward).
+    fn check_input(&self, x: &Tensor<3>, h0: Option<&Tensor<3>>) {
+        let [batch, time, features] = x.dims();
+        assert!(batch > 0 && time > 0, "Gru::forward: empty input of shape {:?}", x.dims());
+        assert_eq!(
+            features, self.input,
+            "Gru::forward: input has {features} features per step, the GRU expects {}",
+            self.input
+        );
+        if let Some(h0) = h0 {
+            let expected = [self.layers.len() * self.directions(), batch, self.hidden];
+            assert_eq!(h0.dims(), expected, "Gru::forward: h0 must be [layers·dirs, B, H]");
+        }
     }
 
     /// PyTorch's parameter names and shapes for this GRU, in `nn.GRU.named_parameters()` order:

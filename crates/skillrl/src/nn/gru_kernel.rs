@@ -1,0 +1,572 @@
+//! One GRU direction over a whole sequence as a single fused CPU operation, forward and
+//! backward, registered with burn as a custom autodiff op for the flex backend.
+//!
+//! # Why
+//!
+//! Composed from burn tensor ops, a GRU step is about fifteen kernels (slices, sigmoids, products,
+//! sums), each allocating its output and each recorded in the autodiff graph; the backward pass
+//! then runs one small weight-gradient matmul per step and adds the results up. On flex the
+//! elementwise kernels also run on one thread. Here:
+//!
+//! - the gate arithmetic of a step is one pass over `[B, H]`, split over the rayon pool by batch rows;
+//! - the forward pass runs one `[B, H] × [H, 3H]` matmul per step (the recurrence) and one input
+//!   projection for the whole sequence;
+//! - the backward pass runs one `[B, 3H] × [3H, H]` matmul per step (the gradient through the
+//!   recurrence) and computes every weight gradient and the input gradient as one large matmul
+//!   over all T·B rows, where the matmul kernel is most efficient.
+//!
+//! The equations are [`super::gru`]'s (PyTorch's `nn.GRU`); the gradients are derived in
+//! [`backward`]. `tests/gru.rs` checks this kernel against the composed implementation and
+//! against finite differences.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, ExtensionType, Flex, backend_extension};
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+use std::sync::Arc;
+
+use super::flex::{dense, slice, tensor as flex_tensor};
+
+/// Sizes of one direction's problem.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dims {
+    /// Time steps T.
+    pub time: usize,
+    /// Batch rows B.
+    pub batch: usize,
+    /// Input features per step.
+    pub input: usize,
+    /// Hidden size H.
+    pub hidden: usize,
+}
+
+/// The forward pass's by-products that the backward pass needs, per step (time order) and
+/// batch row: the gates r, z, n and the hidden side's candidate term W_hn h + b_hn, side by
+/// side as `[T·B, 4H]`.
+#[derive(Clone, Debug)]
+pub struct Saved(Arc<Vec<f32>>);
+
+/// One value per operand of a GRU direction, in the op's order. Row-major shapes: `x`
+/// `[T·B, in]` time-major (row `t·B + b`), `w_ih` `[in, 3H]` and `w_hh` `[H, 3H]` with gates r,
+/// z, n side by side, biases `[3H]`, `h0` `[B, H]`.
+#[derive(Clone, Copy, Debug)]
+pub struct PerOperand<T> {
+    /// The input sequence.
+    pub x: T,
+    /// Input-side weight.
+    pub w_ih: T,
+    /// Hidden-side weight.
+    pub w_hh: T,
+    /// Input-side bias.
+    pub b_ih: T,
+    /// Hidden-side bias.
+    pub b_hh: T,
+    /// Initial hidden state.
+    pub h0: T,
+}
+
+impl<T> PerOperand<T> {
+    /// `[x, w_ih, w_hh, b_ih, b_hh, h0]`.
+    pub fn into_array(self) -> [T; 6] {
+        [self.x, self.w_ih, self.w_hh, self.b_ih, self.b_hh, self.h0]
+    }
+
+    /// `f` applied to every operand.
+    pub fn map<U>(self, f: impl FnMut(T) -> U) -> PerOperand<U> {
+        let [x, w_ih, w_hh, b_ih, b_hh, h0] = self.into_array().map(f);
+        PerOperand {
+            x,
+            w_ih,
+            w_hh,
+            b_ih,
+            b_hh,
+            h0,
+        }
+    }
+}
+
+/// The operands' values.
+pub type Operands<'a> = PerOperand<&'a [f32]>;
+
+/// The gradients with respect to the operands, shaped as them (`x` empty when not asked for).
+pub type Grads = PerOperand<Vec<f32>>;
+
+/// The matmuls below this many multiply-adds run on the calling thread: splitting them costs
+/// more than it saves (the threshold flex uses for its own matmuls).
+const PARALLEL_MACS: usize = 192 * 192 * 192;
+
+/// A row-major `rows × cols` matrix view, or the transpose of one (`cols × rows` stored).
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    transposed: bool,
+}
+
+impl<'a> Mat<'a> {
+    fn new(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        debug_assert_eq!(data.len(), rows * cols);
+        Self {
+            data,
+            rows,
+            cols,
+            transposed: false,
+        }
+    }
+
+    /// This matrix's transpose, without copying.
+    fn t(self) -> Self {
+        Self {
+            rows: self.cols,
+            cols: self.rows,
+            transposed: !self.transposed,
+            ..self
+        }
+    }
+
+    /// (row stride, column stride) of the logical matrix in `data`.
+    fn strides(&self) -> (isize, isize) {
+        if self.transposed {
+            (1, self.rows as isize)
+        } else {
+            (self.cols as isize, 1)
+        }
+    }
+}
+
+/// `dst (rows(a) × cols(b), row-major) = a·b`, or `+= a·b` when `accumulate`.
+fn matmul(dst: &mut [f32], a: Mat, b: Mat, accumulate: bool) {
+    assert_eq!(a.cols, b.rows, "matmul: inner dimensions differ");
+    let (m, n, k) = (a.rows, b.cols, a.cols);
+    assert_eq!(dst.len(), m * n, "matmul: destination has the wrong size");
+    let (a_rs, a_cs) = a.strides();
+    let (b_rs, b_cs) = b.strides();
+    let parallelism = if m * n * k >= PARALLEL_MACS {
+        gemm::Parallelism::Rayon(0)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the three slices hold exactly the m×k, k×n and m×n elements that the strides
+    // address (checked above and in `Mat::new`), and `dst` does not alias `a` or `b` (it is
+    // borrowed mutably).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a_cs,
+            a_rs,
+            b.data.as_ptr(),
+            b_cs,
+            b_rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
+/// Rows per rayon task in the elementwise passes: about 16k values, enough to outweigh the
+/// task's cost.
+fn rows_per_task(width: usize) -> usize {
+    (16_384 / width.max(1)).max(1)
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The time step processed `i`-th: `i`, or `T − 1 − i` for the reverse direction.
+fn step(i: usize, time: usize, reverse: bool) -> usize {
+    if reverse { time - 1 - i } else { i }
+}
+
+/// Runs one direction. Returns the hidden state after every step, `[T·B, H]` in time order (not
+/// processing order), and, when `save`, what [`backward`] needs.
+pub fn forward(d: Dims, op: Operands, reverse: bool, save: bool) -> (Vec<f32>, Option<Saved>) {
+    let (time, batch, input, h) = (d.time, d.batch, d.input, d.hidden);
+    let rows = time * batch;
+    // Input projections of every step at once, bias first.
+    let mut gi: Vec<f32> = op.b_ih.iter().copied().cycle().take(rows * 3 * h).collect();
+    matmul(&mut gi, Mat::new(op.x, rows, input), Mat::new(op.w_ih, input, 3 * h), true);
+
+    let mut out = vec![0.0f32; rows * h];
+    let mut saved = if save { vec![0.0f32; rows * 4 * h] } else { Vec::new() };
+    let mut gh = vec![0.0f32; batch * 3 * h];
+    let mut h_prev = op.h0.to_vec();
+    for i in 0..time {
+        let t = step(i, time, reverse);
+        for row in gh.chunks_exact_mut(3 * h) {
+            row.copy_from_slice(op.b_hh);
+        }
+        matmul(&mut gh, Mat::new(&h_prev, batch, h), Mat::new(op.w_hh, h, 3 * h), true);
+        let block = t * batch..(t + 1) * batch;
+        let out_t = &mut out[block.start * h..block.end * h];
+        let gi_t = &gi[block.start * 3 * h..block.end * 3 * h];
+        let task = rows_per_task(h);
+        let rows_of_step = out_t
+            .par_chunks_mut(task * h)
+            .zip(gi_t.par_chunks(task * 3 * h))
+            .zip(gh.par_chunks(task * 3 * h))
+            .zip(h_prev.par_chunks(task * h));
+        if save {
+            let saved_t = &mut saved[block.start * 4 * h..block.end * 4 * h];
+            rows_of_step
+                .zip(saved_t.par_chunks_mut(task * 4 * h))
+                .for_each(|((((o, gi), gh), hp), sv)| gates_forward(h, o, gi, gh, hp, Some(sv)));
+        } else {
+            rows_of_step.for_each(|(((o, gi), gh), hp)| gates_forward(h, o, gi, gh, hp, None));
+        }
+        h_prev.copy_from_slice(out_t);
+    }
+    (out, save.then(|| Saved(Arc::new(saved))))
+}
+
+/// One step's gate arithmetic for a block of batch rows: `out = n + z·(h_prev − n)` from the
+/// input (`gi`) and hidden (`gh`) projections, `[rows, 3H]` each; `saved` `[rows, 4H]` receives
+/// r, z, n and the hidden candidate term.
+fn gates_forward(h: usize, out: &mut [f32], gi: &[f32], gh: &[f32], h_prev: &[f32], mut saved: Option<&mut [f32]>) {
+    for b in 0..out.len() / h {
+        let (gi, gh) = (&gi[b * 3 * h..(b + 1) * 3 * h], &gh[b * 3 * h..(b + 1) * 3 * h]);
+        let (o, hp) = (&mut out[b * h..(b + 1) * h], &h_prev[b * h..(b + 1) * h]);
+        for j in 0..h {
+            let r = sigmoid(gi[j] + gh[j]);
+            let z = sigmoid(gi[h + j] + gh[h + j]);
+            let ghn = gh[2 * h + j];
+            // tanh(a) = 2σ(2a) − 1: one exp, and exact in both tails.
+            let n = 2.0 * sigmoid(2.0 * (gi[2 * h + j] + r * ghn)) - 1.0;
+            o[j] = n + z * (hp[j] - n);
+            if let Some(s) = saved.as_deref_mut() {
+                let s = &mut s[b * 4 * h..(b + 1) * 4 * h];
+                s[j] = r;
+                s[h + j] = z;
+                s[2 * h + j] = n;
+                s[3 * h + j] = ghn;
+            }
+        }
+    }
+}
+
+/// Gradients of a loss L with respect to every operand, given `dout` = ∂L/∂out `[T·B, H]`
+/// (time order) and the forward pass's `out` and `saved`.
+///
+/// With g = ∂L/∂h' (from `dout` and from the later steps) and h' = n + z·(h − n):
+///
+/// ```text
+/// ∂a_n = g·(1 − z)·(1 − n²)          a_n = gi_n + r·gh_n,  n = tanh(a_n)
+/// ∂a_z = g·(h − n)·z·(1 − z)         a_z = gi_z + gh_z,    z = σ(a_z)
+/// ∂a_r = ∂a_n·gh_n·r·(1 − r)         a_r = gi_r + gh_r,    r = σ(a_r)
+/// ∂gi  = [∂a_r, ∂a_z, ∂a_n]          ∂gh = [∂a_r, ∂a_z, r·∂a_n]
+/// ∂h   = g·z + ∂gh·W_hhᵀ             (to the previous step)
+/// ```
+///
+/// Then over all steps at once: ∂W_ih = xᵀ·∂GI, ∂W_hh = H_prevᵀ·∂GH, the biases' gradients are
+/// the column sums of ∂GI and ∂GH, and ∂x = ∂GI·W_ihᵀ (only when `want_x`).
+pub fn backward(d: Dims, op: Operands, reverse: bool, out: &[f32], saved: &Saved, dout: &[f32], want_x: bool) -> Grads {
+    let (time, batch, input, h) = (d.time, d.batch, d.input, d.hidden);
+    let rows = time * batch;
+    let saved = saved.0.as_slice();
+    let mut dgi = vec![0.0f32; rows * 3 * h];
+    let mut dgh = vec![0.0f32; rows * 3 * h];
+    // The state each step started from, in time order: what ∂W_hh multiplies.
+    let mut h_prev = vec![0.0f32; rows * h];
+    let mut dh = vec![0.0f32; batch * h];
+    let mut dh_prev = vec![0.0f32; batch * h];
+    let block = |t: usize, width: usize| t * batch * width..(t + 1) * batch * width;
+    for i in (0..time).rev() {
+        let t = step(i, time, reverse);
+        let hp: &[f32] = if i == 0 {
+            op.h0
+        } else {
+            &out[block(step(i - 1, time, reverse), h)]
+        };
+        h_prev[block(t, h)].copy_from_slice(hp);
+        let task = rows_per_task(h);
+        dgi[block(t, 3 * h)]
+            .par_chunks_mut(task * 3 * h)
+            .zip(dgh[block(t, 3 * h)].par_chunks_mut(task * 3 * h))
+            .zip(dh_prev.par_chunks_mut(task * h))
+            .zip(dh.par_chunks(task * h))
+            .zip(dout[block(t, h)].par_chunks(task * h))
+            .zip(saved[block(t, 4 * h)].par_chunks(task * 4 * h))
+            .zip(hp.par_chunks(task * h))
+            .for_each(|((((((dgi, dgh), dh_prev), dh), dout), sv), hp)| gates_backward(h, dgi, dgh, dh_prev, dh, dout, sv, hp));
+        matmul(
+            &mut dh_prev,
+            Mat::new(&dgh[block(t, 3 * h)], batch, 3 * h),
+            Mat::new(op.w_hh, h, 3 * h).t(),
+            true,
+        );
+        std::mem::swap(&mut dh, &mut dh_prev);
+    }
+
+    let mut w_ih = vec![0.0f32; input * 3 * h];
+    matmul(&mut w_ih, Mat::new(op.x, rows, input).t(), Mat::new(&dgi, rows, 3 * h), false);
+    let mut w_hh = vec![0.0f32; h * 3 * h];
+    matmul(&mut w_hh, Mat::new(&h_prev, rows, h).t(), Mat::new(&dgh, rows, 3 * h), false);
+    let mut x = Vec::new();
+    if want_x {
+        x = vec![0.0f32; rows * input];
+        matmul(&mut x, Mat::new(&dgi, rows, 3 * h), Mat::new(op.w_ih, input, 3 * h).t(), false);
+    }
+    PerOperand {
+        x,
+        w_ih,
+        w_hh,
+        b_ih: column_sums(&dgi, 3 * h),
+        b_hh: column_sums(&dgh, 3 * h),
+        h0: dh,
+    }
+}
+
+/// One step's gradient arithmetic for a block of batch rows (see [`backward`]): fills `dgi`,
+/// `dgh` and the direct part g·z of `dh_prev` from `dh` (later steps) + `dout` (this step's output).
+#[allow(clippy::too_many_arguments)]
+fn gates_backward(
+    h: usize,
+    dgi: &mut [f32],
+    dgh: &mut [f32],
+    dh_prev: &mut [f32],
+    dh: &[f32],
+    dout: &[f32],
+    saved: &[f32],
+    h_prev: &[f32],
+) {
+    for b in 0..dh.len() / h {
+        let (dgi, dgh) = (&mut dgi[b * 3 * h..(b + 1) * 3 * h], &mut dgh[b * 3 * h..(b + 1) * 3 * h]);
+        let sv = &saved[b * 4 * h..(b + 1) * 4 * h];
+        let rows = b * h..(b + 1) * h;
+        let (dh_prev, dh, dout, hp) = (&mut dh_prev[rows.clone()], &dh[rows.clone()], &dout[rows.clone()], &h_prev[rows]);
+        for j in 0..h {
+            let (r, z, n, ghn) = (sv[j], sv[h + j], sv[2 * h + j], sv[3 * h + j]);
+            let g = dh[j] + dout[j];
+            let da_n = g * (1.0 - z) * (1.0 - n * n);
+            let da_z = g * (hp[j] - n) * z * (1.0 - z);
+            let da_r = da_n * ghn * r * (1.0 - r);
+            dgi[j] = da_r;
+            dgi[h + j] = da_z;
+            dgi[2 * h + j] = da_n;
+            dgh[j] = da_r;
+            dgh[h + j] = da_z;
+            dgh[2 * h + j] = r * da_n;
+            dh_prev[j] = g * z;
+        }
+    }
+}
+
+/// Sums of the columns of a row-major matrix `width` wide.
+fn column_sums(m: &[f32], width: usize) -> Vec<f32> {
+    let mut sums = vec![0.0f32; width];
+    for row in m.chunks_exact(width) {
+        for (s, v) in sums.iter_mut().zip(row) {
+            *s += v;
+        }
+    }
+    sums
+}
+
+// ---------------------------------------------------------------------------------------------
+// The burn custom op.
+
+/// The operands of [`GruKernelBackend::gru_direction`], as backend tensors.
+#[derive(ExtensionType)]
+pub struct GruInputs<B: Backend> {
+    /// `[T·B, in]`, time-major.
+    pub x: FloatTensor<B>,
+    /// `[in, 3H]`.
+    pub w_ih: FloatTensor<B>,
+    /// `[H, 3H]`.
+    pub w_hh: FloatTensor<B>,
+    /// `[3H]`.
+    pub b_ih: FloatTensor<B>,
+    /// `[3H]`.
+    pub b_hh: FloatTensor<B>,
+    /// `[B, H]`.
+    pub h0: FloatTensor<B>,
+}
+
+/// One GRU direction over a sequence, on flex with and without autodiff.
+#[backend_extension(Flex, Autodiff)]
+pub trait GruKernelBackend: Backend {
+    /// Every step's hidden state `[T·B, H]` (time order); `reverse` runs over T−1, …, 0.
+    fn gru_direction(#[extension_type] inputs: GruInputs<Self>, reverse: bool) -> FloatTensor<Self>;
+}
+
+/// flex tensors made dense (contiguous from offset 0), with the problem's sizes.
+#[derive(Clone)]
+struct Dense {
+    dims: Dims,
+    tensors: PerOperand<FlexTensor>,
+}
+
+impl std::fmt::Debug for Dense {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Dense({:?})", self.dims)
+    }
+}
+
+impl Dense {
+    fn new(tensors: PerOperand<FlexTensor>) -> Self {
+        use burn::backend::TensorMetadata;
+        let [batch, hidden] = tensors.h0.shape().dims();
+        let [rows, input] = tensors.x.shape().dims();
+        Self {
+            dims: Dims {
+                time: rows / batch,
+                batch,
+                input,
+                hidden,
+            },
+            tensors: tensors.map(dense),
+        }
+    }
+
+    fn operands(&self) -> Operands<'_> {
+        let t = &self.tensors;
+        PerOperand {
+            x: &t.x,
+            w_ih: &t.w_ih,
+            w_hh: &t.w_hh,
+            b_ih: &t.b_ih,
+            b_hh: &t.b_hh,
+            h0: &t.h0,
+        }
+        .map(slice)
+    }
+
+    /// The operands' shapes, in [`PerOperand`] order.
+    fn shapes(&self) -> PerOperand<Vec<usize>> {
+        let Dims {
+            time,
+            batch,
+            input,
+            hidden,
+        } = self.dims;
+        PerOperand {
+            x: vec![time * batch, input],
+            w_ih: vec![input, 3 * hidden],
+            w_hh: vec![hidden, 3 * hidden],
+            b_ih: vec![3 * hidden],
+            b_hh: vec![3 * hidden],
+            h0: vec![batch, hidden],
+        }
+    }
+}
+
+impl<B: Backend> GruInputs<B> {
+    fn per_operand(self) -> PerOperand<FloatTensor<B>> {
+        PerOperand {
+            x: self.x,
+            w_ih: self.w_ih,
+            w_hh: self.w_hh,
+            b_ih: self.b_ih,
+            b_hh: self.b_hh,
+            h0: self.h0,
+        }
+    }
+}
+
+impl GruKernelBackend for Flex {
+    fn gru_direction(p: GruInputs<Self>, reverse: bool) -> FlexTensor {
+        let d = Dense::new(p.per_operand());
+        let (out, _) = forward(d.dims, d.operands(), reverse, false);
+        flex_tensor(out, [d.dims.time * d.dims.batch, d.dims.hidden])
+    }
+}
+
+/// What the backward step keeps from the forward pass.
+#[derive(Clone, Debug)]
+struct GruState {
+    inputs: Dense,
+    out: FlexTensor,
+    saved: Saved,
+    reverse: bool,
+}
+
+#[derive(Debug)]
+struct GruBackward;
+
+impl Backward<Flex, 6> for GruBackward {
+    type State = GruState;
+
+    fn backward(self, ops: Ops<Self::State, 6>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let dout = dense(grads.consume::<Flex>(&ops.node));
+        let GruState {
+            inputs,
+            out,
+            saved,
+            reverse,
+        } = ops.state;
+        let d = inputs.dims;
+        let want_x = ops.parents[0].is_some();
+        let g = backward(d, inputs.operands(), reverse, slice(&out), &saved, slice(&dout), want_x);
+        let shapes = inputs.shapes().into_array();
+        for ((node, values), shape) in ops.parents.into_iter().zip(g.into_array()).zip(shapes) {
+            if let Some(node) = node {
+                grads.register::<Flex>(node.id, flex_tensor(values, shape));
+            }
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> GruKernelBackend for Autodiff<Flex, C> {
+    fn gru_direction(p: GruInputs<Self>, reverse: bool) -> FloatTensor<Self> {
+        let p = p.per_operand();
+        let nodes = [p.x.node(), p.w_ih.node(), p.w_hh.node(), p.b_ih.node(), p.b_hh.node(), p.h0.node()];
+        let d = Dense::new(p.map(|t| t.into_primitive()));
+        let shape = [d.dims.time * d.dims.batch, d.dims.hidden];
+        match GruBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (out, saved) = forward(d.dims, d.operands(), reverse, true);
+                let out = flex_tensor(out, shape);
+                let state = GruState {
+                    inputs: d,
+                    out: out.clone(),
+                    saved: saved.expect("forward saves when asked to"),
+                    reverse,
+                };
+                prep.finish(state, out)
+            }
+            OpsKind::UnTracked(prep) => {
+                let (out, _) = forward(d.dims, d.operands(), reverse, false);
+                prep.finish(flex_tensor(out, shape))
+            }
+        }
+    }
+}
+
+/// One direction through the fused kernel: `x` `[T·B, in]` time-major, `h0` `[B, H]`; returns
+/// every step's state `[T·B, H]` in time order. Gradients flow to every tracked operand.
+pub fn run_direction(
+    x: Tensor<2>,
+    w_ih: Tensor<2>,
+    w_hh: Tensor<2>,
+    b_ih: Tensor<1>,
+    b_hh: Tensor<1>,
+    h0: Tensor<2>,
+    reverse: bool,
+) -> Tensor<2> {
+    let inputs = GruInputs {
+        x: x.into_dispatch(),
+        w_ih: w_ih.into_dispatch(),
+        w_hh: w_hh.into_dispatch(),
+        b_ih: b_ih.into_dispatch(),
+        b_hh: b_hh.into_dispatch(),
+        h0: h0.into_dispatch(),
+    };
+    Tensor::from_dispatch(<Dispatch as GruKernelBackend>::gru_direction(inputs, reverse))
+}

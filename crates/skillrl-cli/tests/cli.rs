@@ -272,3 +272,73 @@ fn run_then_report() {
     let err = fails(d, &["report", "runs/nothing"]);
     assert!(err.contains("not a run directory"), "{err}");
 }
+
+/// `skillrl study overopt` at toy size: every model trained and evaluated under both budgets, the
+/// table written, then the same call again reading every cell back; and its argument errors.
+#[test]
+fn study_overopt_then_again_from_the_cache() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(d, &["data", "gen", "maze2d-umaze-v1", "--samples", "3000", "--out", "u.hdf5"]);
+    let tiny = "[vae.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vae.train]\nsteps = 4\nbatch_size = 8\n\
+                [vq.model]\nhorizon = 8\nhidden = 16\nencoder_layers = 1\n[vq.train]\nsteps = 4\nbatch_size = 8\n\
+                [oposm]\ndepth = 2\n[vq_cem]\ndepth = 2\n[skill_policy]\nreplan_every = 4\n";
+    std::fs::write(d.join("tiny.toml"), tiny).unwrap();
+    let study = [
+        "study",
+        "overopt",
+        "--task",
+        "maze2d-umaze-v1",
+        "--config",
+        "tiny.toml",
+        "--dataset",
+        "u.hdf5",
+        "--codes",
+        "1,2",
+        "--short",
+        "4x1",
+        "--long",
+        "6x2",
+        "--episodes",
+        "2",
+        "--out",
+        "results/overopt.md",
+    ];
+    let out = ok(d, &study);
+    for line in ["runs/oposm-maze2d-umaze-v1-tiny-s0", "runs/vq-cem-maze2d-umaze-v1-tiny-s0-k2"] {
+        assert!(out.contains(line), "{line} missing from:\n{out}");
+    }
+    assert!(out.contains("VQ k=2    CEM 6x2         normalized"), "{out}");
+    assert!(
+        out.contains("wrote results/overopt.md") && out.contains("wrote results/overopt.json"),
+        "{out}"
+    );
+    let table = std::fs::read_to_string(d.join("results/overopt.md")).unwrap();
+    assert!(
+        table.starts_with("| model | score, CEM 4x1 | success, CEM 4x1 | score, CEM 6x2 | success, CEM 6x2 |"),
+        "{table}"
+    );
+    assert_eq!(
+        table
+            .lines()
+            .filter(|l| l.starts_with("| OPOSM |") || l.starts_with("| VQ k="))
+            .count(),
+        3,
+        "{table}"
+    );
+    let records: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("results/overopt.json")).unwrap()).unwrap();
+    assert_eq!(records["rows"].as_array().unwrap().len(), 3, "{records}");
+    assert_eq!(records["rows"][0]["long"]["episodes"], 2, "{records}");
+
+    let again = ok(d, &study);
+    assert_eq!(again.matches("done before").count(), 3, "{again}");
+    assert_eq!(again.matches(", cached)").count(), 6, "{again}");
+
+    let err = fails(d, &[&study[..10], &["--short", "100"]].concat());
+    assert!(
+        err.contains("`100` is not a CEM budget") && err.contains("POPULATIONxITERATIONS"),
+        "{err}"
+    );
+    let err = fails(d, &[&study[..8], &["--codes", "0,8"]].concat());
+    assert!(err.contains("k = 0") && err.contains("k ≥ 1"), "{err}");
+}

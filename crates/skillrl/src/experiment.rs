@@ -33,13 +33,19 @@ pub const EVAL_SEED: u64 = 100;
 
 /// Where a run's config comes from: a shipped preset, a file of settings, or a file over a
 /// preset (the preset's values for every key the file leaves out).
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ConfigSource {
     /// A shipped preset by name (see [`preset`]); with neither this nor a file, the default one.
     pub preset: Option<String>,
     /// A TOML file with a partial config: over the preset if one is named, else over the
     /// library's defaults.
     pub file: Option<PathBuf>,
+    /// Partial configs as TOML text over the preset and the file, applied in order
+    /// (`"[vq.model]\ncodes = 32"`): what a study varies between runs of one config. They do not
+    /// change the [`label`](Self::label), so runs that differ in them need their own `out`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub set: Vec<String>,
 }
 
 impl ConfigSource {
@@ -47,15 +53,15 @@ impl ConfigSource {
     pub fn preset(name: &str) -> ConfigSource {
         ConfigSource {
             preset: Some(name.to_string()),
-            file: None,
+            ..ConfigSource::default()
         }
     }
 
     /// A file over the library's defaults.
     pub fn file(path: impl Into<PathBuf>) -> ConfigSource {
         ConfigSource {
-            preset: None,
             file: Some(path.into()),
+            ..ConfigSource::default()
         }
     }
 
@@ -69,16 +75,20 @@ impl ConfigSource {
     }
 
     /// The user's config for `task`.
-    fn load(&self, task: &str) -> Result<UserConfig> {
+    pub fn load(&self, task: &str) -> Result<UserConfig> {
         let base = match (&self.preset, &self.file) {
             (Some(name), _) => preset::lookup(name, task)?.config,
             (None, Some(_)) => UserConfig::default(),
             (None, None) => preset::lookup(preset::DEFAULT, task)?.config,
         };
-        match &self.file {
-            Some(path) => crate::run::read_toml_over(path, &base),
-            None => Ok(base),
+        let mut config = match &self.file {
+            Some(path) => crate::run::read_toml_over(path, &base)?,
+            None => base,
+        };
+        for (i, text) in self.set.iter().enumerate() {
+            config = crate::run::parse_toml_over(text, &config, &format!("`set` entry {i}"))?;
         }
+        Ok(config)
     }
 }
 
@@ -171,6 +181,29 @@ pub struct EvalRecord {
     pub wall_seconds: f64,
 }
 
+impl EvalRecord {
+    /// Whether the evaluation ran as `opts` asks: the same episodes, seed and physics (the batch
+    /// does not change the result).
+    pub fn made_with(&self, opts: &EvalOptions) -> bool {
+        (self.episodes, self.eval_seed, self.physics.as_str()) == (opts.episodes, opts.seed, opts.profile.name())
+    }
+}
+
+/// What [`Experiment::train`] did.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// The run's resolved config.
+    pub config: RunConfig,
+    /// The dataset file, and whether this call generated it.
+    pub dataset: (PathBuf, bool),
+    /// Each training stage, in order.
+    pub stages: Vec<StageRecord>,
+    /// The stages this call took from another run (see [`Experiment::share`]), with that run.
+    pub reused: Vec<(&'static str, PathBuf)>,
+}
+
 /// What [`Experiment::run`] did.
 #[derive(Debug, Clone)]
 pub struct Outcome {
@@ -215,34 +248,36 @@ impl Experiment {
             .unwrap_or_else(|| self.data_dir.join(format!("{}.hdf5", self.task)))
     }
 
+    /// The name of the run directory `skillrl run` picks: `<algo>-<task>-<config label>-s<seed>`.
+    pub fn run_name(&self) -> String {
+        format!("{}-{}-{}-s{}", self.algo.name(), self.task, self.config.label(), self.seed)
+    }
+
     /// The run directory.
     pub fn run_dir(&self) -> PathBuf {
-        self.out.clone().unwrap_or_else(|| {
-            let name = format!("{}-{}-{}-s{}", self.algo.name(), self.task, self.config.label(), self.seed);
-            Path::new("runs").join(name)
-        })
+        self.out.clone().unwrap_or_else(|| Path::new("runs").join(self.run_name()))
     }
 
     /// Runs every stage that is not done yet and returns the evaluation. Everything is checked
     /// (task, `from`, config) before anything is generated, trained or deleted.
     pub fn run(&self, events: &mut dyn FnMut(Event)) -> Result<Outcome> {
-        let task = Task::from_id(&self.task)?;
-        let from = self.from.as_deref().map(|f| self.check_from(f)).transpose()?;
-        let user = self.config.load(&self.task)?;
-        let (path, generated) = self.ensure_dataset(&task, events)?;
-        let dataset = data::load(&path)?;
-        let cfg = RunConfig::resolve(self.algo, &path, &dataset, Some(&self.task), user, Some(self.seed))?;
-        let out = self.run_dir();
-        self.prepare(&cfg, &out, from)?;
-        let reused = self.reuse_stages(&cfg, &out)?;
-        let (run, mut stages) = pipeline::train(&cfg, &dataset, &out, &mut |stage, progress| {
-            events(Event::Train { stage, progress })
-        })?;
-        drop(dataset);
+        let Trained {
+            run_dir,
+            dataset,
+            mut stages,
+            reused,
+            ..
+        } = self.train(events)?;
         let start = Instant::now();
-        let (eval, skipped) = match self.cached_eval(run.root())? {
+        let (eval, skipped) = match self.cached_eval(&run_dir)? {
             Some(record) => (record, true),
-            None => (self.evaluate(&cfg, &task, run.root(), events)?, false),
+            None => {
+                let record = self.evaluate(&run_dir, |_| {}, events)?;
+                let text = serde_json::to_string_pretty(&record).expect("an eval record serialises");
+                fsio::write_atomic(&run_dir.join(EVAL_FILE), text.as_bytes())?;
+                pipeline::add_timing(&run_dir, stage::EVAL, record.wall_seconds)?;
+                (record, false)
+            }
         };
         stages.push(StageRecord {
             name: stage::EVAL,
@@ -250,11 +285,35 @@ impl Experiment {
             seconds: start.elapsed().as_secs_f64(),
         });
         Ok(Outcome {
-            run_dir: out,
-            dataset: (path, generated),
+            run_dir,
+            dataset,
             stages,
             reused,
             eval,
+        })
+    }
+
+    /// [`run`](Self::run) without the evaluation: the dataset and every training stage that is
+    /// not done yet, checked first as `run` checks them.
+    pub fn train(&self, events: &mut dyn FnMut(Event)) -> Result<Trained> {
+        let task = Task::from_id(&self.task)?;
+        let from = self.from.as_deref().map(|f| self.check_from(f)).transpose()?;
+        let user = self.config.load(&self.task)?;
+        let (path, generated) = self.ensure_dataset(&task, events)?;
+        let dataset = data::load(&path)?;
+        let config = RunConfig::resolve(self.algo, &path, &dataset, Some(&self.task), user, Some(self.seed))?;
+        let run_dir = self.run_dir();
+        self.prepare(&config, &run_dir, from)?;
+        let reused = self.reuse_stages(&config, &run_dir)?;
+        let (_, stages) = pipeline::train(&config, &dataset, &run_dir, &mut |stage, progress| {
+            events(Event::Train { stage, progress })
+        })?;
+        Ok(Trained {
+            run_dir,
+            config,
+            dataset: (path, generated),
+            stages,
+            reused,
         })
     }
 
@@ -378,23 +437,22 @@ impl Experiment {
 
     /// The run's stored evaluation, if it was made with this experiment's options.
     fn cached_eval(&self, run_dir: &Path) -> Result<Option<EvalRecord>> {
-        let path = run_dir.join(EVAL_FILE);
-        if !path.is_file() {
+        if !run_dir.join(EVAL_FILE).is_file() {
             return Ok(None);
         }
         let record = read_eval(run_dir)?;
-        let same =
-            (record.episodes, record.eval_seed, record.physics.as_str()) == (self.eval.episodes, self.eval.seed, self.eval.profile.name());
-        Ok(same.then_some(record))
+        Ok(record.made_with(&self.eval).then_some(record))
     }
 
-    /// Evaluates the run's policy and stores the result.
-    fn evaluate(&self, cfg: &RunConfig, task: &Task, run_dir: &Path, events: &mut dyn FnMut(Event)) -> Result<EvalRecord> {
+    /// Evaluates the policy of the trained run in `run_dir` with this experiment's evaluation
+    /// options, acting with the run's config as `adjust` changes it (a planner's budget, say), and
+    /// stores nothing: `run` keeps its result in `eval.json`, a study in files of its own.
+    pub fn evaluate(&self, run_dir: &Path, adjust: impl FnOnce(&mut RunConfig), events: &mut dyn FnMut(Event)) -> Result<EvalRecord> {
         let start = Instant::now();
-        let (mut policy, _, _) = pipeline::load_policy(run_dir, None, |_| {})?;
+        let (mut policy, task, cfg) = pipeline::load_policy(run_dir, None, adjust)?;
         let total = (self.eval.episodes * task.max_episode_steps) as u64;
-        let report = evaluate(policy.as_mut(), task, &self.eval, &mut |done| events(Event::Eval { done, total }))?;
-        let record = EvalRecord {
+        let report = evaluate(policy.as_mut(), &task, &self.eval, &mut |done| events(Event::Eval { done, total }))?;
+        Ok(EvalRecord {
             algo: cfg.algo,
             task: report.task.clone(),
             config: self.config.label(),
@@ -409,11 +467,7 @@ impl Experiment {
             time_to_goal_mean: report.time_to_goal_mean,
             normalized: report.per_episode.iter().map(|e| e.normalized).collect(),
             wall_seconds: start.elapsed().as_secs_f64(),
-        };
-        let text = serde_json::to_string_pretty(&record).expect("an eval record serialises");
-        fsio::write_atomic(&run_dir.join(EVAL_FILE), text.as_bytes())?;
-        pipeline::add_timing(run_dir, stage::EVAL, record.wall_seconds)?;
-        Ok(record)
+        })
     }
 }
 
@@ -476,11 +530,15 @@ mod tests {
         let over = ConfigSource {
             preset: Some("quick".into()),
             file: Some(file.clone()),
+            set: vec!["[vq.model]\ncodes = 32\n".into()],
         };
         let cfg = over.load("maze2d-umaze-v1").unwrap();
         assert_eq!(cfg.prior.schedule.mode, AlphaBarMode::Reference);
         assert_eq!(cfg.prior.train, quick.prior.train);
         assert_eq!(cfg.vae, quick.vae);
+        // `set` goes over both, and is not part of the label.
+        assert_eq!(cfg.vq.model.codes, 32);
+        assert_eq!(cfg.vq.train, quick.vq.train);
         assert_eq!(over.label(), "reference-schedule");
         // The file alone sits over the library's defaults.
         let alone = ConfigSource::file(&file).load("maze2d-umaze-v1").unwrap();

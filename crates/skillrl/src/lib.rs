@@ -23,6 +23,7 @@ pub mod report;
 pub mod rng;
 pub mod run;
 pub mod skill;
+pub mod study;
 pub mod train;
 
 pub use error::{Error, Result};

@@ -572,33 +572,3 @@ fn ema_matches_the_hand_computed_average() {
     frozen.update(&b);
     assert_eq!(named_params(frozen.module()), named_params(&a));
 }
-
-/// The fused GELU (what `nn::gelu` runs on flex) against burn's own erf GELU, values and
-/// gradients, over the range where erf's approximation matters and both tails.
-#[test]
-fn fused_gelu_matches_burns() {
-    let device = device();
-    let values: Vec<f32> = (0..4001).map(|i| -10.0 + 0.005 * i as f32).collect();
-    let n = values.len();
-    let x = tensor_from(&values, [n], &device).require_grad();
-    let weights: Vec<f32> = (0..n).map(|i| ((i * 7919) % 13) as f32 / 13.0 - 0.5).collect();
-    let w = tensor_from(&weights, [n], &device);
-    let run = |f: fn(Tensor<1>) -> Tensor<1>| {
-        let y = f(x.clone());
-        let grads = (y.clone() * w.clone()).sum().backward();
-        (to_vec(y), to_vec(x.grad(&grads).expect("x gets a gradient")))
-    };
-    let (ours, ours_grad) = run(skillrl::nn::gelu);
-    let (burns, burns_grad) = run(burn::tensor::activation::gelu);
-    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
-    assert!(worst(&ours, &burns) < 1e-6, "values differ by {}", worst(&ours, &burns));
-    assert!(
-        worst(&ours_grad, &burns_grad) < 2e-6,
-        "gradients differ by {}",
-        worst(&ours_grad, &burns_grad)
-    );
-    // Off autodiff too, and on a 2-D strided view.
-    let plain = x.clone().without_autodiff().reshape([1, n]).repeat_dim(0, 2).swap_dims(0, 1);
-    let strided = to_vec(skillrl::nn::gelu(plain).swap_dims(0, 1).narrow(0, 0, 1).reshape([n]));
-    assert!(worst(&strided, &burns) < 1e-6);
-}

@@ -30,7 +30,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::nn::{self, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor};
+use crate::nn::{self, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor, activation};
 
 /// Shape of a [`Denoiser`]. Defaults are the reference's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -133,8 +133,8 @@ impl Embedding {
     }
 
     fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let x = nn::gelu(self.ln1.forward(self.fc1.forward(x)));
-        nn::gelu(self.ln2.forward(self.fc2.forward(x)))
+        let x = activation::gelu(self.ln1.forward(self.fc1.forward(x)));
+        activation::gelu(self.ln2.forward(self.fc2.forward(x)))
     }
 }
 
@@ -182,8 +182,8 @@ impl ResBlock {
         let d = self.width();
         let w_x = self.fc1.weight.val().narrow(0, 0, d).unsqueeze_dim(0);
         let h = self.norm.forward(x.clone().matmul(w_x) + cond.clone());
-        let h = nn::gelu(h * time.0.clone() + time.1.clone());
-        let h = nn::gelu(self.norm.forward(self.fc2.forward(h)));
+        let h = activation::gelu(h * time.0.clone() + time.1.clone());
+        let h = activation::gelu(self.norm.forward(self.fc2.forward(h)));
         h + x
     }
 }
@@ -273,7 +273,7 @@ impl Denoiser {
     pub fn forward(&self, z_t: Tensor<3>, cond: &Condition, time: &Time) -> Tensor<3> {
         let levels = self.down.len() + 1;
         let run = |i: usize, x: Tensor<3>| self.blocks[i].forward(x, &cond.terms[i], &time.terms[i]);
-        let level = |i: usize, linear: &Linear, x: Tensor<3>| nn::gelu(self.level_norms[i].forward(linear.forward(x)));
+        let level = |i: usize, linear: &Linear, x: Tensor<3>| activation::gelu(self.level_norms[i].forward(linear.forward(x)));
 
         let x0 = self.input.forward(z_t);
         let mut skips = vec![run(0, x0.clone())];

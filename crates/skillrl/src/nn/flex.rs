@@ -1,5 +1,5 @@
-//! What skillrl's own flex ops ([`super::gru_kernel`], [`super::gelu`]) share: telling whether a
-//! device runs on flex, and moving between flex tensors and f32 slices.
+//! What skillrl's own flex ops (so far [`super::gru_kernel`]) need: telling whether a device runs
+//! on flex, and moving between flex tensors and f32 slices.
 
 use burn::backend::DispatchDevice;
 use burn::backend::flex::FlexTensor;

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor, activation, gelu};
+use super::{Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor, activation};
 use crate::error::{Error, Result};
 
 /// The nonlinearity between hidden layers.
@@ -25,7 +25,7 @@ impl Activation {
     pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
         match self {
             Activation::Relu => activation::relu(x),
-            Activation::Gelu => gelu(x),
+            Activation::Gelu => activation::gelu(x),
             Activation::Silu => activation::silu(x),
             Activation::Tanh => activation::tanh(x),
         }

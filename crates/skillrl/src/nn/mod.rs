@@ -10,9 +10,9 @@
 //!
 //! Where profiles showed flex's composed kernels far from this CPU's speed, one fused operation
 //! with a hand-written backward pass replaces them, registered through burn's backend-extension
-//! mechanism: a whole GRU direction ([`gru_kernel`]) and the exact GELU ([`gelu`]). They run
-//! wherever the device is flex ([`flex::runs_on_flex`]); other backends keep burn's ops, and the
-//! tests check each fused op against them.
+//! mechanism: so far a whole GRU direction ([`gru_kernel`]). It runs wherever the device is flex
+//! ([`flex::runs_on_flex`]); other backends keep burn's ops, and the tests check the fused op
+//! against them.
 //!
 //! # Determinism
 //!
@@ -30,7 +30,6 @@ pub mod embed;
 pub mod flex;
 pub mod gaussian;
 pub mod gaussian_mlp;
-pub mod gelu;
 pub mod gru;
 pub mod gru_kernel;
 pub mod mlp;
@@ -48,7 +47,6 @@ pub use checkpoint::{load, save};
 pub use embed::sinusoidal;
 pub use gaussian::{DiagGaussian, GaussianHead, GaussianHeadConfig, kl};
 pub use gaussian_mlp::{GaussianMlp, GaussianMlpConfig};
-pub use gelu::gelu;
 pub use gru::{Gru, GruConfig};
 pub use mlp::{Activation, Mlp, MlpConfig};
 pub use optim::{Ema, OptimConfig, OptimKind, Optimizer, Schedule, StepStats, clip_grad_norm, grad_norm};

@@ -243,6 +243,8 @@ fn gates_forward(h: usize, out: &mut [f32], gi: &[f32], gh: &[f32], h_prev: &[f3
     for b in 0..out.len() / h {
         let (gi, gh) = (&gi[b * 3 * h..(b + 1) * 3 * h], &gh[b * 3 * h..(b + 1) * 3 * h]);
         let (o, hp) = (&mut out[b * h..(b + 1) * h], &h_prev[b * h..(b + 1) * h]);
+        // This row's saved block, sliced once per row rather than once per element.
+        let mut sv = saved.as_deref_mut().map(|s| &mut s[b * 4 * h..(b + 1) * 4 * h]);
         for j in 0..h {
             let r = sigmoid(gi[j] + gh[j]);
             let z = sigmoid(gi[h + j] + gh[h + j]);
@@ -250,8 +252,7 @@ fn gates_forward(h: usize, out: &mut [f32], gi: &[f32], gh: &[f32], h_prev: &[f3
             // tanh(a) = 2σ(2a) − 1: one exp, and exact in both tails.
             let n = 2.0 * sigmoid(2.0 * (gi[2 * h + j] + r * ghn)) - 1.0;
             o[j] = n + z * (hp[j] - n);
-            if let Some(s) = saved.as_deref_mut() {
-                let s = &mut s[b * 4 * h..(b + 1) * 4 * h];
+            if let Some(s) = sv.as_deref_mut() {
                 s[j] = r;
                 s[h + j] = z;
                 s[2 * h + j] = n;

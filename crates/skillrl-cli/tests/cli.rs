@@ -342,3 +342,18 @@ fn study_overopt_then_again_from_the_cache() {
     let err = fails(d, &[&study[..8], &["--codes", "0,8"]].concat());
     assert!(err.contains("k = 0") && err.contains("k ≥ 1"), "{err}");
 }
+
+#[test]
+fn output_into_a_closed_pipe_ends_quietly() {
+    // `skillrl tasks | head -0`: the reader is gone before the first line is printed.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_skillrl"))
+        .arg("tasks")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the binary runs");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

@@ -10,8 +10,9 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::data::{self, Dataset};
-use crate::env::Task;
 use crate::env::collect::{CollectOptions, collect};
+use crate::env::maze2d::Profile;
+use crate::env::{Env, Task};
 use crate::error::{Error, Result};
 use crate::eval::{EvalOptions, evaluate};
 use crate::fsio;
@@ -299,10 +300,22 @@ impl Experiment {
         let task = Task::from_id(&self.task)?;
         let from = self.from.as_deref().map(|f| self.check_from(f)).transpose()?;
         let user = self.config.load(&self.task)?;
+        let run_dir = self.run_dir();
+        // A config that cannot run is refused before minutes of data generation, checked with the
+        // dimensions the task's environment gives its data.
+        let env = task.make_env(Profile::default());
+        let dims = (env.obs_dim(), env.act_dim());
+        RunConfig::assemble(
+            self.algo,
+            &self.dataset_path(),
+            self.task.clone(),
+            dims,
+            user.clone(),
+            Some(self.seed),
+        )?;
         let (path, generated) = self.ensure_dataset(&task, events)?;
         let dataset = data::load(&path)?;
         let config = RunConfig::resolve(self.algo, &path, &dataset, Some(&self.task), user, Some(self.seed))?;
-        let run_dir = self.run_dir();
         self.prepare(&config, &run_dir, from)?;
         let reused = self.reuse_stages(&config, &run_dir)?;
         let (_, stages) = pipeline::train(&config, &dataset, &run_dir, &mut |stage, progress| {
@@ -398,7 +411,9 @@ impl Experiment {
         let position = |s: &str| order.iter().position(|&o| o == s).unwrap_or(0);
         let changed = old.first_changed_stage(cfg);
         match (changed, from) {
-            (None, None) => return Ok(()),
+            // Sections the algorithm does not read may differ: the run takes the new ones, so
+            // that its config.toml is what the next call resolves.
+            (None, None) => return if old == *cfg { Ok(()) } else { run.replace_config(cfg) },
             (Some(changed), None) => {
                 return Err(Error::config(
                     format!(

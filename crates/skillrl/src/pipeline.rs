@@ -254,6 +254,19 @@ impl RunConfig {
             }
         };
         Task::from_id(&task)?;
+        RunConfig::assemble(algo, dataset_path, task, (dataset.obs_dim(), dataset.act_dim()), user, seed)
+    }
+
+    /// [`resolve`](Self::resolve) for a known task and dataset dimensions, without the dataset:
+    /// what `skillrl run` checks before it generates one.
+    pub fn assemble(
+        algo: Algo,
+        dataset_path: &Path,
+        task: String,
+        (obs_dim, act_dim): (usize, usize),
+        user: UserConfig,
+        seed: Option<u64>,
+    ) -> Result<RunConfig> {
         let UserConfig {
             mut vae,
             mut bc,
@@ -280,8 +293,8 @@ impl RunConfig {
             algo,
             dataset: dataset_path.to_path_buf(),
             task,
-            obs_dim: dataset.obs_dim(),
-            act_dim: dataset.act_dim(),
+            obs_dim,
+            act_dim,
             vae,
             bc,
             skill_policy,
@@ -357,7 +370,7 @@ impl RunConfig {
     /// The first of the algorithm's stages whose result would differ if it were trained with
     /// `other` instead of `self` (every later stage depends on it), or [`stage::EVAL`] when only
     /// the evaluation differs (how the policy acts, or the task), or `None` when the two are the
-    /// same.
+    /// same for this algorithm: sections only other algorithms read may differ.
     pub fn first_changed_stage(&self, other: &RunConfig) -> Option<&'static str> {
         let stages = self.algo.stages();
         if self.algo != other.algo {
@@ -365,9 +378,31 @@ impl RunConfig {
         }
         match stages.iter().find(|s| self.stage_inputs(s) != other.stage_inputs(s)) {
             Some(&s) => Some(s),
-            None if self != other => Some(stage::EVAL),
+            None if self.eval_inputs() != other.eval_inputs() => Some(stage::EVAL),
             None => None,
         }
+    }
+
+    /// What the evaluation reads besides the trained stages: the task and the sections of the
+    /// config the algorithm's policy acts by. A preset that gains a section for another algorithm
+    /// (`[vq]`, say) leaves an LDCQ run's evaluation standing.
+    pub fn eval_inputs(&self) -> serde_json::Value {
+        let acting = match self.algo {
+            Algo::Bc => serde_json::json!({}),
+            Algo::SkillBc => serde_json::json!({ "skill_policy": to_json(&self.skill_policy) }),
+            Algo::Ldcq | Algo::BcqH | Algo::Ldgc => {
+                serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "sampling": to_json(&self.sampling) })
+            }
+            Algo::Ldcp => serde_json::json!({
+                "skill_policy": to_json(&self.skill_policy), "sampling": to_json(&self.sampling), "ldcp": to_json(&self.ldcp),
+            }),
+            Algo::Oposm => serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "oposm": to_json(&self.oposm) }),
+            Algo::VqCem => serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "vq_cem": to_json(&self.vq_cem) }),
+            Algo::VqSearch => {
+                serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "vq_search": to_json(&self.vq_search) })
+            }
+        };
+        serde_json::json!({ "task": self.task, "acting": acting })
     }
 
     /// Everything stage `name`'s artifact depends on, as a comparable value: the dataset, the

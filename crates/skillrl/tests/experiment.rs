@@ -10,6 +10,7 @@ mod common;
 use skillrl::experiment::{ConfigSource, Event, Experiment, read_eval};
 use skillrl::pipeline::{Algo, RunConfig, UserConfig, read_timings};
 use skillrl::report::Report;
+use skillrl::run::RunDir;
 use skillrl::train::read_state;
 
 /// Every stage at toy size, so that a whole LDCQ run takes seconds.
@@ -85,6 +86,15 @@ fn run_generates_the_dataset_trains_every_stage_evaluates_then_skips_it_all() {
     let third = more.run(&mut |_| {}).unwrap();
     assert_eq!(third.eval.episodes, 3);
     assert!(third.stages[..4].iter().all(|s| s.skipped) && !third.stages[4].skipped);
+
+    // A section only other algorithms read may change: nothing is redone, and the run's
+    // config.toml takes the new section, so that the next call finds the config it resolves.
+    let mut vq_changed = more.clone();
+    vq_changed.config.set = vec!["[vq.model]\ncodes = 3\n".into()];
+    let fourth = vq_changed.run(&mut |_| {}).unwrap();
+    assert!(fourth.stages.iter().all(|s| s.skipped), "{:?}", fourth.stages);
+    let stored: RunConfig = RunDir::open(&first.run_dir).unwrap().config().unwrap();
+    assert_eq!(stored.vq.model.codes, 3);
 
     // LDCP and BCQ-H of the same seed reuse what LDCQ trained with the same inputs, not more.
     let mut ldcp = experiment(dir.path(), Algo::Ldcp, TINY);
@@ -220,8 +230,11 @@ fn the_first_changed_stage_is_the_earliest_whose_inputs_differ() {
     assert_eq!(changed(&|u| u.q.stride = 3), Some("support"));
     assert_eq!(changed(&|u| u.q.learner.polyak_tau = 0.01), Some("q"));
     assert_eq!(changed(&|u| u.sampling.samples = 7), Some("eval"));
-    // A section LDCQ does not train with still makes another config: the evaluation is redone.
-    assert_eq!(changed(&|u| u.goal_prior.stride = 9), Some("eval"));
+    assert_eq!(changed(&|u| u.skill_policy.replan_every = 3), Some("eval"));
+    // Sections only other algorithms read leave every LDCQ stage and its evaluation standing.
+    assert_eq!(changed(&|u| u.goal_prior.stride = 9), None);
+    assert_eq!(changed(&|u| u.vq.model.codes = 32), None);
+    assert_eq!(changed(&|u| u.oposm.population = 7), None);
     // Another task with the same dataset only evaluates elsewhere; another dataset retrains all.
     let elsewhere = |dataset: &str, task: &str| {
         let other = RunConfig::resolve(Algo::Ldcq, Path::new(dataset), &data, Some(task), UserConfig::default(), None).unwrap();
@@ -229,4 +242,21 @@ fn the_first_changed_stage_is_the_earliest_whose_inputs_differ() {
     };
     assert_eq!(elsewhere("d.hdf5", "maze2d-medium-v1"), Some("eval"));
     assert_eq!(elsewhere("e.hdf5", "maze2d-umaze-v1"), Some("vae"));
+}
+
+#[test]
+fn a_config_that_cannot_run_is_refused_before_the_dataset_is_generated() {
+    let dir = tempfile::tempdir().unwrap();
+    let exp = experiment(
+        dir.path(),
+        Algo::Ldcq,
+        &TINY.replace("batch_size = 8\nsteps_per_epoch = 3", "batch_size = 0\nsteps_per_epoch = 3"),
+    );
+    let mut generated = false;
+    let err = exp.run(&mut |e| generated |= matches!(e, Event::Dataset { .. })).unwrap_err();
+    assert!(err.to_string().contains("batch_size"), "{err}");
+    assert!(
+        !generated && !exp.dataset_path().exists(),
+        "the dataset was generated for a config that cannot run"
+    );
 }

@@ -75,12 +75,12 @@ impl ConfigSource {
         }
     }
 
-    /// The user's config for `task`.
-    pub fn load(&self, task: &str) -> Result<UserConfig> {
+    /// The user's config for `algo` on `task`.
+    pub fn load(&self, task: &str, algo: Algo) -> Result<UserConfig> {
         let base = match (&self.preset, &self.file) {
-            (Some(name), _) => preset::lookup(name, task)?.config,
+            (Some(name), _) => preset::lookup(name, task, algo)?.config,
             (None, Some(_)) => UserConfig::default(),
-            (None, None) => preset::lookup(preset::DEFAULT, task)?.config,
+            (None, None) => preset::lookup(preset::DEFAULT, task, algo)?.config,
         };
         let mut config = match &self.file {
             Some(path) => crate::run::read_toml_over(path, &base)?,
@@ -299,7 +299,7 @@ impl Experiment {
     pub fn train(&self, events: &mut dyn FnMut(Event)) -> Result<Trained> {
         let task = Task::from_id(&self.task)?;
         let from = self.from.as_deref().map(|f| self.check_from(f)).transpose()?;
-        let user = self.config.load(&self.task)?;
+        let user = self.config.load(&self.task, self.algo)?;
         let run_dir = self.run_dir();
         // A config that cannot run is refused before minutes of data generation, checked with the
         // dimensions the task's environment gives its data.
@@ -541,13 +541,13 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("reference-schedule.toml");
         std::fs::write(&file, "[prior.schedule]\nmode = \"reference\"\nzero_terminal_snr = false\n").unwrap();
-        let quick = preset::lookup("quick", "maze2d-umaze-v1").unwrap().config;
+        let quick = preset::lookup("quick", "maze2d-umaze-v1", Algo::Ldcq).unwrap().config;
         let over = ConfigSource {
             preset: Some("quick".into()),
             file: Some(file.clone()),
             set: vec!["[vq.model]\ncodes = 32\n".into()],
         };
-        let cfg = over.load("maze2d-umaze-v1").unwrap();
+        let cfg = over.load("maze2d-umaze-v1", Algo::Ldcq).unwrap();
         assert_eq!(cfg.prior.schedule.mode, AlphaBarMode::Reference);
         assert_eq!(cfg.prior.train, quick.prior.train);
         assert_eq!(cfg.vae, quick.vae);
@@ -556,7 +556,7 @@ mod tests {
         assert_eq!(cfg.vq.train, quick.vq.train);
         assert_eq!(over.label(), "reference-schedule");
         // The file alone sits over the library's defaults.
-        let alone = ConfigSource::file(&file).load("maze2d-umaze-v1").unwrap();
+        let alone = ConfigSource::file(&file).load("maze2d-umaze-v1", Algo::Ldcq).unwrap();
         assert_eq!(alone.vae, UserConfig::default().vae);
         assert_eq!(ConfigSource::default().label(), "default");
     }

@@ -88,21 +88,22 @@ impl Algo {
         }
     }
 
+    /// Every algorithm.
+    pub const ALL: [Algo; 9] = [
+        Algo::Bc,
+        Algo::SkillBc,
+        Algo::Ldgc,
+        Algo::Ldcp,
+        Algo::Oposm,
+        Algo::VqCem,
+        Algo::VqSearch,
+        Algo::Ldcq,
+        Algo::BcqH,
+    ];
+
     /// The algorithm called `name`.
     pub fn parse(name: &str) -> Option<Algo> {
-        [
-            Algo::Bc,
-            Algo::SkillBc,
-            Algo::Ldgc,
-            Algo::Ldcp,
-            Algo::Oposm,
-            Algo::VqCem,
-            Algo::VqSearch,
-            Algo::Ldcq,
-            Algo::BcqH,
-        ]
-        .into_iter()
-        .find(|a| a.name() == name)
+        Algo::ALL.into_iter().find(|a| a.name() == name)
     }
 }
 

@@ -1,11 +1,13 @@
 //! The run configs shipped in `configs/`, built into the library so that `skillrl run` works from
 //! any directory. A preset is a partial [`UserConfig`] over the defaults, chosen by name and task:
 //! `<preset>-<family>.toml` (the family is the task id's first word, `maze2d`), then
-//! `<preset>-<task>.toml` over it for what one task needs differently; the `default` preset drops
-//! the prefix (`maze2d.toml`, `maze2d-large-v1.toml`).
+//! `<preset>-<task>.toml` over it for what one task needs differently, then
+//! `<preset>-<family>.<algo>.toml` and `<preset>-<task>.<algo>.toml` for what one algorithm needs
+//! (OPOSM's own β-VAE, say); the `default` preset drops the prefix (`maze2d.toml`,
+//! `maze2d.oposm.toml`).
 
 use crate::error::{Error, Result};
-use crate::pipeline::UserConfig;
+use crate::pipeline::{Algo, UserConfig};
 
 /// The preset a run uses when it names none.
 pub const DEFAULT: &str = "default";
@@ -15,6 +17,9 @@ const FILES: &[(&str, &str)] = &[
     ("maze2d.toml", include_str!("../../../configs/maze2d.toml")),
     ("cpu-maze2d.toml", include_str!("../../../configs/cpu-maze2d.toml")),
     ("quick-maze2d.toml", include_str!("../../../configs/quick-maze2d.toml")),
+    ("maze2d.oposm.toml", include_str!("../../../configs/maze2d.oposm.toml")),
+    ("cpu-maze2d.oposm.toml", include_str!("../../../configs/cpu-maze2d.oposm.toml")),
+    ("quick-maze2d.oposm.toml", include_str!("../../../configs/quick-maze2d.oposm.toml")),
 ];
 
 /// A preset resolved for a task.
@@ -47,14 +52,15 @@ fn names_in(files: &[(&'static str, &str)]) -> Vec<&'static str> {
     names
 }
 
-/// The preset `name` for `task`, or an error that lists what exists.
-pub fn lookup(name: &str, task: &str) -> Result<Preset> {
-    lookup_in(FILES, name, task)
+/// The preset `name` for `algo` on `task`, or an error that lists what exists.
+pub fn lookup(name: &str, task: &str, algo: Algo) -> Result<Preset> {
+    lookup_in(FILES, name, task, algo)
 }
 
-fn lookup_in(shipped: &[(&'static str, &str)], name: &str, task: &str) -> Result<Preset> {
+fn lookup_in(shipped: &[(&'static str, &str)], name: &str, task: &str, algo: Algo) -> Result<Preset> {
     let family = task.split('-').next().unwrap_or(task);
-    let candidates: Vec<String> = [family, task]
+    let (family_algo, task_algo) = (format!("{family}.{}", algo.name()), format!("{task}.{}", algo.name()));
+    let candidates: Vec<String> = [family, task, &family_algo, &task_algo]
         .iter()
         .map(|stem| {
             if name == DEFAULT {
@@ -98,15 +104,18 @@ mod tests {
     fn every_shipped_preset_parses_and_validates_for_each_maze() {
         for name in names() {
             for task in ["maze2d-umaze-v1", "maze2d-medium-v1", "maze2d-large-v1"] {
-                let preset = lookup(name, task).unwrap();
-                assert!(preset.files[0].ends_with("maze2d.toml"), "{:?}", preset.files);
-                // Every stage the presets configure must pass its own checks.
-                let c = &preset.config;
-                c.vae.validate().unwrap();
-                c.prior.validate().unwrap();
-                c.goal_prior.validate().unwrap();
-                c.q.validate().unwrap();
-                c.bc.train.validate().unwrap();
+                for algo in Algo::ALL {
+                    let preset = lookup(name, task, algo).unwrap();
+                    assert!(preset.files[0].ends_with("maze2d.toml"), "{:?}", preset.files);
+                    // Every stage the presets configure must pass its own checks.
+                    let c = &preset.config;
+                    c.vae.validate().unwrap();
+                    c.prior.validate().unwrap();
+                    c.goal_prior.validate().unwrap();
+                    c.vq.validate().unwrap();
+                    c.q.validate().unwrap();
+                    c.bc.train.validate().unwrap();
+                }
             }
         }
         assert_eq!(names(), vec!["cpu", DEFAULT, "quick"]);
@@ -114,7 +123,7 @@ mod tests {
 
     #[test]
     fn a_preset_overrides_only_the_keys_it_sets() {
-        let quick = lookup("quick", "maze2d-umaze-v1").unwrap().config;
+        let quick = lookup("quick", "maze2d-umaze-v1", Algo::Ldcq).unwrap().config;
         let default = UserConfig::default();
         assert_ne!(quick.vae.train.steps, default.vae.train.steps);
         // The quick file does not touch the VAE's β, so it keeps the library's value.
@@ -128,19 +137,51 @@ mod tests {
             ("quick-maze2d-large-v1.toml", "[vae.train]\nsteps = 20\n"),
             ("maze2d.toml", ""),
         ];
-        let large = lookup_in(&shipped, "quick", "maze2d-large-v1").unwrap();
+        let large = lookup_in(&shipped, "quick", "maze2d-large-v1", Algo::Ldcq).unwrap();
         assert_eq!(large.files, ["configs/quick-maze2d.toml", "configs/quick-maze2d-large-v1.toml"]);
         assert_eq!((large.config.vae.train.steps, large.config.vae.train.batch_size), (20, 4));
-        let umaze = lookup_in(&shipped, "quick", "maze2d-umaze-v1").unwrap();
+        let umaze = lookup_in(&shipped, "quick", "maze2d-umaze-v1", Algo::Ldcq).unwrap();
         assert_eq!(umaze.config.vae.train.steps, 10);
         assert_eq!(names_in(&shipped), [DEFAULT, "quick"]);
     }
 
     #[test]
+    fn an_algorithm_file_layers_over_the_task_file_for_that_algorithm_only() {
+        let shipped = [
+            ("quick-maze2d.toml", "[vae.train]\nsteps = 10\nbatch_size = 4\n"),
+            ("quick-maze2d-large-v1.toml", "[vae.train]\nsteps = 20\n"),
+            ("quick-maze2d.oposm.toml", "[vae.model]\nbeta = 1.0\n[vae.train]\nsteps = 30\n"),
+            ("quick-maze2d-umaze-v1.oposm.toml", "[vae.model]\nhorizon = 20\n"),
+        ];
+        let large = lookup_in(&shipped, "quick", "maze2d-large-v1", Algo::Oposm).unwrap();
+        assert_eq!(
+            large.files,
+            [
+                "configs/quick-maze2d.toml",
+                "configs/quick-maze2d-large-v1.toml",
+                "configs/quick-maze2d.oposm.toml"
+            ]
+        );
+        let vae = &large.config.vae;
+        assert_eq!(
+            (vae.model.beta, vae.model.horizon, vae.train.steps, vae.train.batch_size),
+            (1.0, 30, 30, 4)
+        );
+        let umaze = lookup_in(&shipped, "quick", "maze2d-umaze-v1", Algo::Oposm).unwrap();
+        assert_eq!((umaze.config.vae.model.beta, umaze.config.vae.model.horizon), (1.0, 20));
+        let ldcq = lookup_in(&shipped, "quick", "maze2d-large-v1", Algo::Ldcq).unwrap();
+        assert_eq!(
+            (ldcq.config.vae.model.beta, ldcq.config.vae.train.steps),
+            (UserConfig::default().vae.model.beta, 20)
+        );
+        assert_eq!(names_in(&shipped), ["quick"]);
+    }
+
+    #[test]
     fn an_unknown_preset_or_family_names_the_files_it_looked_for() {
-        let err = lookup("fast", "maze2d-umaze-v1").unwrap_err().to_string();
+        let err = lookup("fast", "maze2d-umaze-v1", Algo::Ldcq).unwrap_err().to_string();
         assert!(err.contains("configs/fast-maze2d.toml") && err.contains("quick"), "{err}");
-        let err = lookup("quick", "antmaze-large-diverse-v2").unwrap_err().to_string();
+        let err = lookup("quick", "antmaze-large-diverse-v2", Algo::Ldcq).unwrap_err().to_string();
         assert!(err.contains("configs/quick-antmaze.toml"), "{err}");
     }
 }

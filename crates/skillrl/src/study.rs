@@ -213,14 +213,17 @@ impl OveroptStudy {
                 "name a markdown file such as results/overopt.md: its records are written beside it as .json",
             ));
         }
-        let user = self.config.load(&self.task)?;
+        let (oposm, vq) = (
+            self.config.load(&self.task, Algo::Oposm)?,
+            self.config.load(&self.task, Algo::VqCem)?,
+        );
         for (field, budget) in [("short", self.short), ("long", self.long)] {
-            for (section, cem) in [("oposm", &user.oposm), ("vq_cem", &user.vq_cem)] {
+            for (section, cem) in [("oposm", &oposm.oposm), ("vq_cem", &vq.vq_cem)] {
                 check_budget(field, budget, section, cem)?;
             }
         }
         for &codes in &self.codes {
-            let mut vq = user.vq.clone();
+            let mut vq = vq.vq.clone();
             vq.model.codes = codes;
             vq.validate()?;
         }

@@ -20,6 +20,8 @@ const FILES: &[(&str, &str)] = &[
     ("maze2d.oposm.toml", include_str!("../../../configs/maze2d.oposm.toml")),
     ("cpu-maze2d.oposm.toml", include_str!("../../../configs/cpu-maze2d.oposm.toml")),
     ("quick-maze2d.oposm.toml", include_str!("../../../configs/quick-maze2d.oposm.toml")),
+    ("cpu-maze2d.ldgc.toml", include_str!("../../../configs/cpu-maze2d.ldgc.toml")),
+    ("quick-maze2d.ldgc.toml", include_str!("../../../configs/quick-maze2d.ldgc.toml")),
 ];
 
 /// A preset resolved for a task.

@@ -2,7 +2,7 @@
 //! against the naive one, and the classifier-free-guidance mask.
 
 use skillrl::diffusion::{Bound, Denoiser, DenoiserConfig, X0Predictor};
-use skillrl::nn::{self, Tensor};
+use skillrl::nn::{self, Module, Tensor};
 use skillrl::rng;
 
 const Z: usize = 16;
@@ -115,4 +115,17 @@ fn condition_mask_really_changes_the_output() {
 
     let unconditional = Bound::new(&net, a).predict_x0(z_t, 20, false);
     assert!(max_abs_diff(unconditional, dropped_a) < 1e-5);
+}
+
+/// Off autodiff the blocks take the fused LayerNorm–FiLM–GELU pass; the prediction is the one
+/// the composed ops make on the autodiff device.
+#[test]
+fn inference_off_autodiff_matches_the_training_forward() {
+    let net = net(4);
+    let (states, z_t) = (randn(5, [6, S]), randn(6, [6 * 8, Z]));
+    let train = Bound::new(&net, states.clone()).predict_x0(z_t.clone(), 12, true);
+    let frozen = net.clone().valid();
+    let infer = Bound::new(&frozen, states.without_autodiff()).predict_x0(z_t.without_autodiff(), 12, true);
+    let diff = max_abs_diff(train, infer.to_device(&nn::device()));
+    assert!(diff < 1e-4, "inference vs training forward: {diff}");
 }

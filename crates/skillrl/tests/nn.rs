@@ -572,3 +572,39 @@ fn ema_matches_the_hand_computed_average() {
     frozen.update(&b);
     assert_eq!(named_params(frozen.module()), named_params(&a));
 }
+
+/// The fused GELU(LN(x)·scale + shift) pass that inference on flex uses, against the composed
+/// burn ops on the autodiff device: with and without FiLM, one FiLM row for all or one per
+/// group, odd sizes, and a batch large enough to run on the pool.
+#[test]
+fn fused_norm_gelu_equals_the_composed_ops() {
+    use skillrl::nn::{LayerNormConfig, norm_gelu};
+    let dev = device();
+    let plain = dev.clone().without_autodiff();
+    let randn = |seed: u64, shape: [usize; 3]| standard_normal(&mut skillrl::rng::seeded(seed), shape, &dev);
+    for (n, m, d, film_rows) in [(3, 5, 7, 3), (3, 5, 7, 1), (2, 700, 64, 2), (1, 1, 1, 1)] {
+        let mut norm = LayerNormConfig::new(d).init(&dev);
+        norm.gamma = Param::from_tensor(randn(10, [1, 1, d]).reshape([d]));
+        norm.beta = Some(Param::from_tensor(randn(11, [1, 1, d]).reshape([d])));
+        // Large inputs reach GELU's tails, where the erf approximation is furthest off.
+        let x = randn(12, [n, m, d]).mul_scalar(3.0);
+        let (scale, shift) = (randn(13, [film_rows, 1, d]), randn(14, [film_rows, 1, d]));
+        for film in [Some((&scale, &shift)), None] {
+            let want = to_vec(norm_gelu::composed(x.clone(), &norm, film));
+            let film_plain = film.map(|(a, b)| (a.clone().without_autodiff(), b.clone().without_autodiff()));
+            let got = norm_gelu(
+                x.clone().without_autodiff(),
+                &norm.clone().valid(),
+                film_plain.as_ref().map(|(a, b)| (a, b)),
+            );
+            assert_eq!(got.device(), plain, "the fused pass stays off autodiff");
+            let got = to_vec(got);
+            let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0.0, f32::max);
+            assert!(
+                worst < 2e-5,
+                "[{n}, {m}, {d}] with {film_rows} FiLM rows (film {}): max diff {worst}",
+                film.is_some()
+            );
+        }
+    }
+}

@@ -30,7 +30,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::nn::{self, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor, activation};
+use crate::nn::{self, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor};
 
 /// Shape of a [`Denoiser`]. Defaults are the reference's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -133,8 +133,8 @@ impl Embedding {
     }
 
     fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let x = activation::gelu(self.ln1.forward(self.fc1.forward(x)));
-        activation::gelu(self.ln2.forward(self.fc2.forward(x)))
+        let x = nn::norm_gelu(self.fc1.forward(x), &self.ln1, None);
+        nn::norm_gelu(self.fc2.forward(x), &self.ln2, None)
     }
 }
 
@@ -181,9 +181,8 @@ impl ResBlock {
     fn forward(&self, x: Tensor<3>, cond: &Tensor<3>, time: &(Tensor<3>, Tensor<3>)) -> Tensor<3> {
         let d = self.width();
         let w_x = self.fc1.weight.val().narrow(0, 0, d).unsqueeze_dim(0);
-        let h = self.norm.forward(x.clone().matmul(w_x) + cond.clone());
-        let h = activation::gelu(h * time.0.clone() + time.1.clone());
-        let h = activation::gelu(self.norm.forward(self.fc2.forward(h)));
+        let h = nn::norm_gelu(x.clone().matmul(w_x) + cond.clone(), &self.norm, Some((&time.0, &time.1)));
+        let h = nn::norm_gelu(self.fc2.forward(h), &self.norm, None);
         h + x
     }
 }
@@ -273,7 +272,7 @@ impl Denoiser {
     pub fn forward(&self, z_t: Tensor<3>, cond: &Condition, time: &Time) -> Tensor<3> {
         let levels = self.down.len() + 1;
         let run = |i: usize, x: Tensor<3>| self.blocks[i].forward(x, &cond.terms[i], &time.terms[i]);
-        let level = |i: usize, linear: &Linear, x: Tensor<3>| activation::gelu(self.level_norms[i].forward(linear.forward(x)));
+        let level = |i: usize, linear: &Linear, x: Tensor<3>| nn::norm_gelu(linear.forward(x), &self.level_norms[i], None);
 
         let x0 = self.input.forward(z_t);
         let mut skips = vec![run(0, x0.clone())];

@@ -7,7 +7,7 @@ use super::sampler::{self, SamplerConfig, SamplerKind};
 use super::schedule::Schedule;
 use super::{Bound, Denoiser};
 use crate::error::{Error, Result};
-use crate::nn::{self, Tensor};
+use crate::nn::{self, Module, Tensor};
 use crate::rng::Rng;
 
 /// p_ψ(z | c): a denoiser and the schedule it was trained with.
@@ -50,18 +50,18 @@ impl LatentPrior {
             "{} generators do not split {n} condition rows",
             rngs.len()
         );
+        // Sampling runs off autodiff (`Module::valid` copies handles, not weights): a forward pass
+        // on the autodiff device leaves graph entries behind, even untracked, which burn sweeps
+        // only during later backward passes, one layer per pass, each pass walking all of them;
+        // and off autodiff the denoiser's blocks take the fused LayerNorm–FiLM–GELU pass.
         let device = cond.device();
+        let (net, cond) = (self.net.clone().valid(), cond.without_autodiff());
         let rows = n / rngs.len() * samples;
-        let z = self.net.z_dim();
-        let noise: Vec<Tensor<2>> = rngs.iter_mut().map(|r| nn::standard_normal(r, [rows, z], &device)).collect();
-        let bound = Bound::new(&self.net, cond);
-        Ok(sampler::sample_grouped(
-            &bound,
-            &self.schedule,
-            sampler,
-            Tensor::cat(noise, 0),
-            rngs,
-        ))
+        let z = net.z_dim();
+        let noise: Vec<Tensor<2>> = rngs.iter_mut().map(|r| nn::standard_normal(r, [rows, z], &cond.device())).collect();
+        let bound = Bound::new(&net, cond);
+        let latents = sampler::sample_grouped(&bound, &self.schedule, sampler, Tensor::cat(noise, 0), rngs);
+        Ok(latents.to_device(&device))
     }
 }
 

@@ -33,6 +33,7 @@ pub mod gaussian_mlp;
 pub mod gru;
 pub mod gru_kernel;
 pub mod mlp;
+pub mod norm_gelu;
 pub mod optim;
 
 use std::sync::Mutex;
@@ -49,6 +50,7 @@ pub use gaussian::{DiagGaussian, GaussianHead, GaussianHeadConfig, kl};
 pub use gaussian_mlp::{GaussianMlp, GaussianMlpConfig};
 pub use gru::{Gru, GruConfig};
 pub use mlp::{Activation, Mlp, MlpConfig};
+pub use norm_gelu::norm_gelu;
 pub use optim::{Ema, OptimConfig, OptimKind, Optimizer, Schedule, StepStats, clip_grad_norm, grad_norm};
 
 /// The device skillrl computes on, with autodiff enabled so that the same tensors can be trained.

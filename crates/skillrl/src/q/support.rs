@@ -124,15 +124,11 @@ impl SupportSource<'_> {
     /// # Panics
     /// If `rngs` is empty or its length does not divide N.
     pub fn sample(&self, states: Tensor<2>, samples: usize, rngs: &mut [Rng]) -> Result<Tensor<2>> {
-        // The draws run off autodiff (`Module::valid` copies handles, not weights): a forward pass
-        // on the autodiff device leaves graph entries behind, even untracked, and burn sweeps them
-        // only during later backward passes, one layer per pass, each pass walking all of them.
-        // A support set's thousands of sampler steps would make every later Q update crawl.
+        // The draws run off autodiff, as `LatentPrior::sample`'s do: a support set's thousands of
+        // prior evaluations on the autodiff device would make every later Q update crawl.
         let states = states.without_autodiff();
         match self {
-            SupportSource::Diffusion(prior, sampler) => {
-                LatentPrior::new(prior.net().valid(), prior.schedule().clone()).sample(states, samples, sampler, rngs)
-            }
+            SupportSource::Diffusion(prior, sampler) => prior.sample(states, samples, sampler, rngs),
             SupportSource::GaussianPrior(vae) => {
                 let [n, _] = states.dims();
                 assert!(

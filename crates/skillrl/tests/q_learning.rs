@@ -10,7 +10,7 @@ use proptest::prelude::*;
 use proptest::test_runner::RngSeed;
 use rand::RngExt;
 use skillrl::Error;
-use skillrl::nn::{self, OptimConfig, named_params, tensor_from, to_vec};
+use skillrl::nn::{self, Module, OptimConfig, named_params, tensor_from, to_vec};
 use skillrl::q::{
     PriorityKind, QArch, QBatch, QLearner, QLearnerConfig, QNet, QNetConfig, Replay, ReplayConfig, SumTree, TargetRule, support_targets,
 };
@@ -262,6 +262,12 @@ fn forward_support_equals_forward_on_repeated_rows() {
         let worst = fast.iter().zip(&slow).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
         println!("{arch:?}: max |forward_support − forward| = {worst:e}");
         assert!(worst < 1e-5, "{arch:?}: {fast:?} vs {slow:?}");
+        // Off autodiff (the target nets' scoring) the LayerNorm–GELU pairs run fused.
+        let plain = dev.clone().without_autodiff();
+        let frozen = net.clone().valid();
+        let off = to_vec(frozen.forward_support(tensor_from(&states, [b, s], &plain), tensor_from(&support, [b, n, z], &plain)));
+        let worst = off.iter().zip(&fast).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{arch:?} off autodiff: {off:?} vs {fast:?}");
     }
 }
 

@@ -126,10 +126,11 @@ impl Mlp {
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
             if i < last {
-                if let Some(norm) = self.norms.get(i) {
-                    x = norm.forward(x);
-                }
-                x = self.activation.apply(x);
+                x = match (self.norms.get(i), self.activation) {
+                    (Some(norm), Activation::Gelu) => super::norm_gelu(x, norm, None),
+                    (Some(norm), act) => act.apply(norm.forward(x)),
+                    (None, act) => act.apply(x),
+                };
             }
         }
         x

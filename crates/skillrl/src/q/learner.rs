@@ -285,9 +285,12 @@ impl QLearner {
     pub fn targets(&self, batch: &QBatch) -> Result<SupportTargets> {
         self.check_dims(batch)?;
         let (b, n) = (batch.len(), batch.n_support);
-        let next = nn::tensor_from(&batch.next_states, [b, batch.state_dim], &self.device);
-        let support = nn::tensor_from(&batch.support, [b, n, batch.z_dim], &self.device);
-        let score = |j: usize| nn::to_vec(self.target(j).forward_support(next.clone(), support.clone()));
+        // Off autodiff: the support sets are most of an update's work, need no graph, and take the
+        // fused LayerNorm–GELU pass there (`Module::valid` copies handles, not weights).
+        let device = self.device.clone().without_autodiff();
+        let next = nn::tensor_from(&batch.next_states, [b, batch.state_dim], &device);
+        let support = nn::tensor_from(&batch.support, [b, n, batch.z_dim], &device);
+        let score = |j: usize| nn::to_vec(self.target(j).clone().valid().forward_support(next.clone(), support.clone()));
         let (q0, q1) = (score(0), score(1));
         Ok(support_targets(
             self.config.target_rule,

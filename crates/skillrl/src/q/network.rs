@@ -24,7 +24,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::nn::{self, Activation, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Mlp, MlpConfig, Module, Tensor, activation};
+use crate::nn::{self, Activation, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Mlp, MlpConfig, Module, Tensor};
 
 /// Which Q-network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -146,7 +146,7 @@ struct Branch {
 
 impl Branch {
     fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        activation::gelu(self.norm.forward(self.mlp.forward(x)))
+        nn::norm_gelu(self.mlp.forward(x), &self.norm, None)
     }
 }
 
@@ -201,7 +201,7 @@ impl QNet {
 
     /// Everything after the joint Linear: LN, GELU, tail. `[..., hidden]` → `[..., 1]`.
     fn head<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.tail.forward(activation::gelu(self.joint_norm.forward(x)))
+        self.tail.forward(nn::norm_gelu(x, &self.joint_norm, None))
     }
 
     /// Q(s_i, z_i) for states `[B, S]` and latents `[B, Z]`, as `[B]`.

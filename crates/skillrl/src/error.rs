@@ -77,3 +77,36 @@ impl Error {
 
 /// Result with [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// `Ok` when every named count is positive, else the config error for the first that is 0:
+/// "`{what}` `{name}` is 0", with `defaults` (where to find good values) in the fix.
+pub fn require_positive<T: Copy + Default + PartialEq>(what: &str, counts: &[(&str, T)], defaults: &str) -> Result<()> {
+    match counts.iter().find(|(_, v)| *v == T::default()) {
+        Some((name, _)) => Err(Error::config(
+            format!("{what} `{name}` is 0"),
+            format!("set `{name}` to a positive value ({defaults})"),
+        )),
+        None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn require_positive_names_the_first_zero_count_and_the_defaults() {
+        assert!(require_positive("CEM", &[("population", 1usize), ("depth", 2)], "defaults: …").is_ok());
+        let err = require_positive(
+            "CEM",
+            &[("population", 5u64), ("iterations", 0), ("depth", 0)],
+            "defaults: iterations 10",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("CEM `iterations` is 0") && err.contains("(defaults: iterations 10)"),
+            "{err}"
+        );
+    }
+}

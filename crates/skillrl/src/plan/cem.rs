@@ -69,12 +69,7 @@ impl CemConfig {
             ("iterations", self.iterations),
             ("depth", self.depth),
         ];
-        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return Err(Error::config(
-                format!("CEM `{name}` is 0"),
-                format!("set `{name}` to a positive value (defaults: population 100, iterations 10, depth 10)"),
-            ));
-        }
+        crate::error::require_positive("CEM", &positive, "defaults: population 100, iterations 10, depth 10")?;
         if !(self.elite_fraction > 0.0 && self.elite_fraction <= 1.0) {
             return Err(Error::config(
                 format!("CEM `elite_fraction` = {} is not in (0, 1]", self.elite_fraction),

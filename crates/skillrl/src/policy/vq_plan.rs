@@ -90,12 +90,7 @@ impl VqSearchConfig {
     /// model's k codes and n slots.
     pub fn validate(&self, model: &VqSkillModel) -> Result<()> {
         let positive = [("depth", self.depth), ("limit", self.limit), ("chunk", self.chunk)];
-        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return Err(Error::config(
-                format!("VQ exhaustive search `{name}` is 0"),
-                format!("set `{name}` to a positive value (defaults: depth 1, limit 65536, chunk 4096)"),
-            ));
-        }
+        crate::error::require_positive("VQ exhaustive search", &positive, "defaults: depth 1, limit 65536, chunk 4096")?;
         self.execute.validate(model.horizon())?;
         let (k, slots) = (model.codes(), model.slots() * self.depth);
         let count = u32::try_from(slots).ok().and_then(|s| k.checked_pow(s));

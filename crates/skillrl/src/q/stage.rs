@@ -116,12 +116,11 @@ impl QStageConfig {
             ("checkpoint_every", self.checkpoint_every),
             ("log_every", self.log_every),
         ];
-        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return Err(Error::config(
-                format!("Q stage `{name}` is 0"),
-                format!("set `{name}` to a positive value (defaults: steps 100000, batch_size 128, checkpoint_every 3000, log_every 50)"),
-            ));
-        }
+        crate::error::require_positive(
+            "Q stage",
+            &positive,
+            "defaults: steps 100000, batch_size 128, checkpoint_every 3000, log_every 50",
+        )?;
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
             return Err(Error::config(
                 format!("Q stage `gamma` must be in (0, 1], got {}", self.gamma),

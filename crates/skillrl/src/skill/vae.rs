@@ -99,12 +99,7 @@ impl SkillVaeConfig {
             ("hidden", self.hidden),
             ("encoder_layers", self.encoder_layers),
         ];
-        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return Err(Error::config(
-                format!("skill model `{name}` is 0"),
-                format!("set `{name}` to a positive value (see SkillVaeConfig's defaults)"),
-            ));
-        }
+        crate::error::require_positive("skill model", &positive, "see SkillVaeConfig's defaults")?;
         if !(self.beta.is_finite() && self.beta >= 0.0) {
             return Err(Error::config(
                 format!("skill model `beta` = {} is not a finite value ≥ 0", self.beta),

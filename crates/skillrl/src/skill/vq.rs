@@ -121,12 +121,7 @@ impl VqSkillConfig {
             ("hidden", self.hidden),
             ("encoder_layers", self.encoder_layers),
         ];
-        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return Err(Error::config(
-                format!("VQ skill model `{name}` is 0"),
-                format!("set `{name}` to a positive value (see VqSkillConfig's defaults)"),
-            ));
-        }
+        crate::error::require_positive("VQ skill model", &positive, "see VqSkillConfig's defaults")?;
         let weights = [
             ("codebook_weight", self.codebook_weight),
             ("commitment_weight", self.commitment_weight),

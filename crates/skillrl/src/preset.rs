@@ -124,6 +124,30 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_algorithm_files_change_only_their_algorithm() {
+        for name in ["quick", "cpu", DEFAULT] {
+            let ldcq = lookup(name, "maze2d-medium-v1", Algo::Ldcq).unwrap().config;
+            let oposm = lookup(name, "maze2d-medium-v1", Algo::Oposm).unwrap().config;
+            assert_eq!((oposm.vae.model.beta, oposm.vae.model.horizon), (1.0, 20), "{name}");
+            assert_eq!(ldcq.vae.model.beta, 0.05, "{name}");
+            assert_eq!(
+                (oposm.vae.train.clone(), oposm.sampling.clone()),
+                (ldcq.vae.train.clone(), ldcq.sampling.clone())
+            );
+        }
+        for name in ["quick", "cpu"] {
+            let ldgc = lookup(name, "maze2d-umaze-v1", Algo::Ldgc).unwrap().config;
+            let ldcq = lookup(name, "maze2d-umaze-v1", Algo::Ldcq).unwrap().config;
+            assert_eq!(
+                (ldgc.sampling.sampler.guidance, ldcq.sampling.sampler.guidance),
+                (1.5, 1.0),
+                "{name}"
+            );
+            assert_eq!(ldgc.vae, ldcq.vae, "LDGC shares LDCQ's VAE");
+        }
+    }
+
+    #[test]
     fn a_preset_overrides_only_the_keys_it_sets() {
         let quick = lookup("quick", "maze2d-umaze-v1", Algo::Ldcq).unwrap().config;
         let default = UserConfig::default();

@@ -16,7 +16,7 @@ use skillrl::env::collect::{CollectOptions, collect};
 use skillrl::env::maze2d::Profile;
 use skillrl::env::score::Summary;
 use skillrl::eval::{EvalOptions, EvalReport, evaluate};
-use skillrl::experiment::{ConfigSource, Event, Experiment, Outcome};
+use skillrl::experiment::{ConfigSource, DataSource, Event, Experiment, Outcome};
 use skillrl::pipeline::{self, Algo, RunConfig, StageRecord, UserConfig, stage};
 use skillrl::policy::{ExpertPolicy, Policy, RandomPolicy};
 use skillrl::study::{CemBudget, Event as StudyEvent, OveroptStudy};
@@ -581,7 +581,7 @@ fn run_experiment(args: RunArgs) -> Result<()> {
         let mut exp = Experiment::new(algo, &args.task);
         exp.config = args.source.config();
         exp.seed = args.source.seed;
-        exp.dataset = args.source.dataset.clone();
+        exp.data.file = args.source.dataset.clone();
         exp.out = args.out.clone();
         exp.from = args.from.clone();
         // Runs of one call share the stages they have in common (one VAE for LDCQ and LDCP, say).
@@ -642,7 +642,10 @@ fn overopt(args: OveroptArgs) -> Result<()> {
         task: args.task,
         config: args.source.config(),
         seed: args.source.seed,
-        dataset: args.source.dataset,
+        data: DataSource {
+            file: args.source.dataset,
+            ..DataSource::default()
+        },
         codes: args.codes,
         short: args.short,
         long: args.long,

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::Task;
 use crate::error::{Error, Result};
 use crate::eval::EvalOptions;
-use crate::experiment::{self, ConfigSource, EVAL_SEED, EvalRecord, Experiment, Trained};
+use crate::experiment::{self, ConfigSource, DataSource, EVAL_SEED, EvalRecord, Experiment, Trained};
 use crate::fsio;
 use crate::pipeline::{Algo, RunConfig};
 use crate::plan::CemConfig;
@@ -117,12 +117,8 @@ pub struct OveroptStudy {
     pub config: ConfigSource,
     /// Seed of every training stage.
     pub seed: u64,
-    /// The dataset file, which must exist; `None`: `<data_dir>/<task>.hdf5`, generated if absent.
-    pub dataset: Option<PathBuf>,
-    /// Where generated datasets live.
-    pub data_dir: PathBuf,
-    /// Rows of a generated dataset; `None`: D4RL's size for the task.
-    pub generate_rows: Option<usize>,
+    /// The dataset every model trains on.
+    pub data: DataSource,
     /// Where the models' run directories live: OPOSM's is `skillrl run oposm`'s own, so that the
     /// study reuses it; VQ's are `skillrl run vq-cem`'s with `-k<codes>` appended.
     pub runs_dir: PathBuf,
@@ -147,9 +143,7 @@ impl Default for OveroptStudy {
             task: "maze2d-large-v1".into(),
             config: ConfigSource::default(),
             seed: 0,
-            dataset: None,
-            data_dir: PathBuf::from("data"),
-            generate_rows: None,
+            data: DataSource::default(),
             runs_dir: PathBuf::from("runs"),
             codes: vec![1, 4, 8, 32, 128],
             short: CemBudget::SHORT,
@@ -249,9 +243,7 @@ impl OveroptStudy {
         let mut exp = Experiment::new(model.algo(), &self.task);
         exp.config = self.config.clone();
         exp.seed = self.seed;
-        exp.dataset = self.dataset.clone();
-        exp.data_dir = self.data_dir.clone();
-        exp.generate_rows = self.generate_rows;
+        exp.data = self.data.clone();
         exp.eval.episodes = self.episodes;
         exp.eval.seed = self.eval_seed;
         let plain = exp.run_name();

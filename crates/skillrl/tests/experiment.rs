@@ -27,8 +27,8 @@ fn experiment(dir: &Path, algo: Algo, config: &str) -> Experiment {
     std::fs::write(&path, config).unwrap();
     let mut exp = Experiment::new(algo, "maze2d-umaze-v1");
     exp.config = ConfigSource::file(path);
-    exp.data_dir = dir.join("data");
-    exp.generate_rows = Some(3000);
+    exp.data.dir = dir.join("data");
+    exp.data.generate_rows = Some(3000);
     exp.out = Some(dir.join(algo.name()));
     exp.eval.episodes = 2;
     exp

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
-use skillrl::experiment::{ConfigSource, EvalRecord, Experiment};
+use skillrl::experiment::{ConfigSource, DataSource, EvalRecord, Experiment};
 use skillrl::pipeline::{Algo, RunConfig};
 use skillrl::run::RunDir;
 use skillrl::study::{CemBudget, Event, Model, OveroptStudy, OveroptTable, Row};
@@ -33,8 +33,11 @@ fn study(dir: &Path) -> OveroptStudy {
     OveroptStudy {
         task: "maze2d-umaze-v1".into(),
         config: ConfigSource::file(config),
-        data_dir: dir.join("data"),
-        generate_rows: Some(3000),
+        data: DataSource {
+            dir: dir.join("data"),
+            generate_rows: Some(3000),
+            ..DataSource::default()
+        },
         runs_dir: dir.join("runs"),
         codes: vec![1, 2],
         short: SHORT,
@@ -77,7 +80,7 @@ fn every_model_is_trained_once_and_evaluated_under_both_budgets_and_a_rerun_reus
     // `skillrl run vq-cem` of the same config trained k = 2 (the config's own) before: the study
     // links that model instead of training it again.
     let mut plain = Experiment::new(Algo::VqCem, &study.task);
-    (plain.config, plain.data_dir, plain.generate_rows) = (study.config.clone(), study.data_dir.clone(), study.generate_rows);
+    (plain.config, plain.data) = (study.config.clone(), study.data.clone());
     plain.out = Some(study.runs_dir.join(plain.run_name()));
     plain.train(&mut |_| {}).unwrap();
 
@@ -260,7 +263,7 @@ fn a_bad_study_is_refused_before_anything_runs_naming_the_field_and_the_fix() {
             assert!(err.contains(part), "`{part}` missing from: {err}");
         }
     }
-    assert!(!base.runs_dir.exists() && !base.data_dir.exists(), "a refused study left files");
+    assert!(!base.runs_dir.exists() && !base.data.dir.exists(), "a refused study left files");
 }
 
 fn record(normalized_mean: f64, normalized_stderr: f64, success_rate: f64) -> EvalRecord {

@@ -43,18 +43,18 @@ pub fn norm_gelu<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&
     let dims = x.dims();
     let d = dims[D - 1];
     let rows = dims[..D - 1].iter().product::<usize>();
+    let gamma = norm.gamma.val();
+    let beta = norm.beta.as_ref().map_or_else(|| gamma.zeros_like(), |b| b.val());
     let (scale, shift, film_rows) = match film {
         Some((scale, shift)) => (scale.clone().reshape([-1]), shift.clone().reshape([-1]), scale.dims()[0]),
-        None => (Tensor::ones([d], &x.device()), Tensor::zeros([d], &x.device()), 1),
+        // Without FiLM the op skips its second affine map; γ and β only fill the slots (handles,
+        // not copies), so that this hot path allocates nothing for them.
+        None => (gamma.clone(), beta.clone(), 0),
     };
     let inputs = NormGeluInputs {
         x: x.reshape([rows, d]).into_dispatch(),
-        gamma: norm.gamma.val().into_dispatch(),
-        beta: norm
-            .beta
-            .as_ref()
-            .map_or_else(|| Tensor::zeros([d], &scale.device()), |b| b.val())
-            .into_dispatch(),
+        gamma: gamma.into_dispatch(),
+        beta: beta.into_dispatch(),
         scale: scale.into_dispatch(),
         shift: shift.into_dispatch(),
     };
@@ -99,7 +99,8 @@ pub struct NormGeluInputs<B: Backend> {
 /// The fused pass, on flex (inference only: see the module docs).
 #[backend_extension(Flex)]
 pub trait NormGeluBackend: Backend {
-    /// GELU(LN(x)·scale + shift), with `film_rows` FiLM rows over equal groups of x's rows.
+    /// GELU(LN(x)·scale + shift), with `film_rows` FiLM rows over equal groups of x's rows
+    /// (0: GELU(LN(x)), `scale` and `shift` unread).
     fn norm_gelu(#[extension_type] inputs: NormGeluInputs<Self>, film_rows: usize) -> FloatTensor<Self>;
 }
 
@@ -107,29 +108,26 @@ impl NormGeluBackend for Flex {
     fn norm_gelu(p: NormGeluInputs<Self>, film_rows: usize) -> FlexTensor {
         let [rows, d] = p.x.shape().dims();
         let [x, gamma, beta, scale, shift] = [p.x, p.gamma, p.beta, p.scale, p.shift].map(dense);
-        let out = forward(
-            slice(&x),
-            d,
-            [slice(&gamma), slice(&beta)],
-            [slice(&scale), slice(&shift)],
-            film_rows,
-        );
+        let film = (film_rows > 0).then(|| ([slice(&scale), slice(&shift)], film_rows));
+        let out = forward(slice(&x), d, [slice(&gamma), slice(&beta)], film);
         flex_tensor(out, [rows, d])
     }
 }
 
 /// GELU(LN(x)·scale + shift) over the rows of `x` (`[R, d]` row-major), with `norm` = (γ, β)
-/// and `film` = (scale, shift) of `film_rows` rows each, row k serving the k-th of `film_rows`
-/// equal groups of rows.
-pub fn forward(x: &[f32], d: usize, norm: [&[f32]; 2], film: [&[f32]; 2], film_rows: usize) -> Vec<f32> {
+/// and `film` = ((scale, shift), K): K rows each, row k serving the k-th of K equal groups of
+/// rows. Without `film`, GELU(LN(x)).
+pub fn forward(x: &[f32], d: usize, norm: [&[f32]; 2], film: Option<([&[f32]; 2], usize)>) -> Vec<f32> {
     let rows = x.len() / d;
-    assert_eq!(rows % film_rows, 0, "{rows} rows do not split into {film_rows} FiLM groups");
-    let group = rows / film_rows;
+    let group = film.map_or(rows.max(1), |(_, k)| {
+        assert_eq!(rows % k, 0, "{rows} rows do not split into {k} FiLM groups");
+        rows / k
+    });
     let mut out = vec![0.0f32; x.len()];
     let row_pass = |r: usize, x: &[f32], y: &mut [f32]| {
         let k = r / group;
-        let (scale, shift) = (&film[0][k * d..(k + 1) * d], &film[1][k * d..(k + 1) * d]);
-        norm_gelu_row(x, y, norm, [scale, shift]);
+        let film = film.map(|([scale, shift], _)| [&scale[k * d..(k + 1) * d], &shift[k * d..(k + 1) * d]]);
+        norm_gelu_row(x, y, norm, film);
     };
     if x.len() < PARALLEL_ELEMENTS {
         for (r, (x, y)) in x.chunks(d).zip(out.chunks_mut(d)).enumerate() {
@@ -148,14 +146,23 @@ pub fn forward(x: &[f32], d: usize, norm: [&[f32]; 2], film: [&[f32]; 2], film_r
     out
 }
 
-fn norm_gelu_row(x: &[f32], y: &mut [f32], [gamma, beta]: [&[f32]; 2], [scale, shift]: [&[f32]; 2]) {
+fn norm_gelu_row(x: &[f32], y: &mut [f32], [gamma, beta]: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
     let n = x.len() as f32;
     let mean = x.iter().sum::<f32>() / n;
     let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
     let inv = 1.0 / (var + EPSILON).sqrt();
-    for i in 0..x.len() {
-        let u = ((x[i] - mean) * inv * gamma[i] + beta[i]) * scale[i] + shift[i];
-        y[i] = 0.5 * u * (1.0 + erf(u * std::f32::consts::FRAC_1_SQRT_2));
+    let gelu = |u: f32| 0.5 * u * (1.0 + erf(u * std::f32::consts::FRAC_1_SQRT_2));
+    match film {
+        Some([scale, shift]) => {
+            for i in 0..x.len() {
+                y[i] = gelu(((x[i] - mean) * inv * gamma[i] + beta[i]) * scale[i] + shift[i]);
+            }
+        }
+        None => {
+            for i in 0..x.len() {
+                y[i] = gelu((x[i] - mean) * inv * gamma[i] + beta[i]);
+            }
+        }
     }
 }
 

@@ -101,6 +101,20 @@ impl Algo {
         Algo::BcqH,
     ];
 
+    /// The config sections the algorithm's policy acts by, besides its trained stages: what its
+    /// evaluation depends on ([`RunConfig::eval_inputs`]).
+    pub fn acting_sections(self) -> &'static [&'static str] {
+        match self {
+            Algo::Bc => &[],
+            Algo::SkillBc => &["skill_policy"],
+            Algo::Ldcq | Algo::BcqH | Algo::Ldgc => &["skill_policy", "sampling"],
+            Algo::Ldcp => &["skill_policy", "sampling", "ldcp"],
+            Algo::Oposm => &["skill_policy", "oposm"],
+            Algo::VqCem => &["skill_policy", "vq_cem"],
+            Algo::VqSearch => &["skill_policy", "vq_search"],
+        }
+    }
+
     /// The algorithm called `name`.
     pub fn parse(name: &str) -> Option<Algo> {
         Algo::ALL.into_iter().find(|a| a.name() == name)
@@ -388,21 +402,13 @@ impl RunConfig {
     /// config the algorithm's policy acts by. A preset that gains a section for another algorithm
     /// (`[vq]`, say) leaves an LDCQ run's evaluation standing.
     pub fn eval_inputs(&self) -> serde_json::Value {
-        let acting = match self.algo {
-            Algo::Bc => serde_json::json!({}),
-            Algo::SkillBc => serde_json::json!({ "skill_policy": to_json(&self.skill_policy) }),
-            Algo::Ldcq | Algo::BcqH | Algo::Ldgc => {
-                serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "sampling": to_json(&self.sampling) })
-            }
-            Algo::Ldcp => serde_json::json!({
-                "skill_policy": to_json(&self.skill_policy), "sampling": to_json(&self.sampling), "ldcp": to_json(&self.ldcp),
-            }),
-            Algo::Oposm => serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "oposm": to_json(&self.oposm) }),
-            Algo::VqCem => serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "vq_cem": to_json(&self.vq_cem) }),
-            Algo::VqSearch => {
-                serde_json::json!({ "skill_policy": to_json(&self.skill_policy), "vq_search": to_json(&self.vq_search) })
-            }
-        };
+        let all = to_json(self);
+        let acting: serde_json::Map<String, serde_json::Value> = self
+            .algo
+            .acting_sections()
+            .iter()
+            .map(|&s| (s.to_string(), all[s].clone()))
+            .collect();
         serde_json::json!({ "task": self.task, "acting": acting })
     }
 

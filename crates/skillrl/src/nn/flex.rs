@@ -1,5 +1,5 @@
-//! What skillrl's own flex ops (so far [`super::gru_kernel`]) need: telling whether a device runs
-//! on flex, and moving between flex tensors and f32 slices.
+//! What skillrl's own flex ops ([`super::gru_kernel`], [`super::norm_gelu`]) need: telling
+//! whether a device runs on flex, and moving between flex tensors and f32 slices.
 
 use burn::backend::DispatchDevice;
 use burn::backend::flex::FlexTensor;
@@ -8,6 +8,11 @@ use burn::tensor::{Device, TensorData};
 /// Whether tensors on `device` run on flex (with or without autodiff), where our ops apply.
 pub fn runs_on_flex(device: &Device) -> bool {
     matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
+}
+
+/// Whether tensors on `device` run on flex without autodiff, where our inference-only ops apply.
+pub fn runs_on_flex_without_autodiff(device: &Device) -> bool {
+    matches!(device.as_dispatch(), DispatchDevice::Flex(_))
 }
 
 /// `t` laid out densely from offset 0 (a copy only when it is a strided view).

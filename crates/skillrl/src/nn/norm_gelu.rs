@@ -1,5 +1,6 @@
 //! GELU(LayerNorm(x) · scale + shift) as one pass over the rows, for inference on flex: the
-//! denoiser's block (LayerNorm, FiLM, GELU) and its embeddings (LayerNorm, GELU).
+//! denoiser's block (LayerNorm, FiLM, GELU), and every LayerNorm–GELU pair without FiLM (the
+//! denoiser's embeddings, the Q-nets, LayerNorm MLPs).
 //!
 //! # Why
 //!
@@ -9,25 +10,26 @@
 //! per row computes the moments, normalises, applies both affine maps and a GELU whose erf is
 //! Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7, below f32's resolution near 1).
 //!
-//! Sampling (decisions, support sets, figures) runs off autodiff, so the fused pass has no
-//! backward: [`norm_gelu`] uses it only for tensors on flex without autodiff, and everything else
-//! (training, other backends) takes the composed ops, which the tests compare it with.
+//! Sampling (decisions, support sets, figures) and the Q targets run off autodiff, so the fused
+//! pass has no backward: [`norm_gelu`] uses it only for tensors on flex without autodiff, and
+//! everything else (training, other backends) takes the composed ops, which the tests compare it
+//! with.
 
-use burn::backend::DispatchDevice;
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, Dispatch, ExtensionType, Flex, TensorMetadata, backend_extension};
-use burn::tensor::{Device, Tensor, activation};
+use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
 use super::LayerNorm;
-use super::flex::{dense, slice, tensor as flex_tensor};
+use super::flex::{dense, runs_on_flex_without_autodiff, slice, tensor as flex_tensor};
 
 /// burn's LayerNorm ε (`LayerNormConfig`'s default, which every norm in skillrl uses).
 const EPSILON: f32 = 1e-5;
 
-/// Outputs below this many elements are computed on the calling thread: splitting them over the
-/// pool costs more than it saves (measured on the decision's `[50, 128]` blocks).
+/// Outputs below this many elements are computed on the calling thread: a pooled GELU kernel
+/// tried earlier lost to flex's single-threaded one at the decision's `[50, 128]` sizes. The
+/// threshold itself is a choice, not a measurement.
 const PARALLEL_ELEMENTS: usize = 1 << 16;
 
 /// Rows per parallel task.
@@ -74,10 +76,6 @@ pub fn composed<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&T
             activation::gelu(h3 * scale.clone() + shift.clone()).reshape(dims)
         }
     }
-}
-
-fn runs_on_flex_without_autodiff(device: &Device) -> bool {
-    matches!(device.as_dispatch(), DispatchDevice::Flex(_))
 }
 
 /// The operands of [`NormGeluBackend::norm_gelu`]: `x` `[R, d]`; `gamma`, `beta` `[d]`;

@@ -25,6 +25,8 @@ BATCH, HORIZON, OBS, ACT, Z, HIDDEN, LAYERS = 128, 30, 4, 2, 16, 256, 2
 BETA_KL, MIN_STD = 0.05, 1e-4
 WIDTHS, EMBED, TIME_FEATURES, STEPS = [128, 32, 16, 8], 256, 128, 100
 STATES, SAMPLES, SUPPORT = 100, 50, 100
+# Episodes replanned at once by the decision stages: a batch, and one (the latency of a decision).
+DECISION_EPISODES = {"policy_decision": STATES, "policy_decision_1": 1}
 PAIRS = 4096  # encoded (state, latent) pairs the prior batches are drawn from
 HALF_LN_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -346,8 +348,9 @@ def flops(stage):
         return 2 * sample_macs(STATES, SAMPLES, 10)
     if stage == "q_step":
         return 2 * 2 * support_macs(BATCH, SUPPORT) + 6 * 2 * BATCH * (Q_STATE + Q_PAIR)
-    if stage == "policy_decision":
-        return 2 * (sample_macs(STATES, SAMPLES, 10) + 2 * support_macs(STATES, SAMPLES) + STATES * decoder_macs())
+    if stage.startswith("policy_decision"):
+        n = DECISION_EPISODES[stage]
+        return 2 * (sample_macs(n, SAMPLES, 10) + 2 * support_macs(n, SAMPLES) + n * decoder_macs())
     raise ValueError(stage)
 
 
@@ -411,18 +414,18 @@ def q_stage():
     return lambda: learner.update(batch)
 
 
-def policy_stage():
+def policy_stage(episodes):
     vae, net, schedule = SkillVae().requires_grad_(False), Denoiser().requires_grad_(False), Schedule()
     q = [QNet().requires_grad_(False), QNet().requires_grad_(False)]
-    obs = np.random.default_rng(0).standard_normal((STATES, OBS))
+    obs = np.random.default_rng(0).standard_normal((episodes, OBS))
 
     def step():
         with torch.inference_mode():
             states = torch.from_numpy(obs).float()
             candidates = sample(net, schedule, states, SAMPLES, "ddim10")
-            support = candidates.reshape(STATES, SAMPLES, Z)
+            support = candidates.reshape(episodes, SAMPLES, Z)
             score = torch.minimum(q[0].forward_support(states, support), q[1].forward_support(states, support))
-            chosen = support[torch.arange(STATES), score.argmax(1)]
+            chosen = support[torch.arange(episodes), score.argmax(1)]
             return decode(vae, states, chosen).double().numpy()
 
     return step
@@ -435,7 +438,8 @@ STAGES = {
     "sample_ddpm105": lambda: sample_stage("ddpm105"),
     "sample_ddim10": lambda: sample_stage("ddim10"),
     "q_step": q_stage,
-    "policy_decision": policy_stage,
+    "policy_decision": lambda: policy_stage(DECISION_EPISODES["policy_decision"]),
+    "policy_decision_1": lambda: policy_stage(DECISION_EPISODES["policy_decision_1"]),
 }
 
 

@@ -36,7 +36,7 @@ for line in sys.stdin:
 if [ "$#" -gt 0 ]; then
     stages=("$@")
 else
-    stages=(vae_step prior_step_b32 prior_step_b128 sample_ddpm105 sample_ddim10 q_step policy_decision)
+    stages=(vae_step prior_step_b32 prior_step_b128 sample_ddpm105 sample_ddim10 q_step policy_decision policy_decision_1)
 fi
 raw="$(mktemp)"
 trap 'rm -f "$raw"' EXIT

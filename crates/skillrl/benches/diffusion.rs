@@ -73,7 +73,9 @@ fn prior_sample(c: &mut Criterion) {
     let mut group = c.benchmark_group("prior_sample_100x50");
     group.sample_size(10);
     for (name, sampler) in samplers {
-        group.throughput(Throughput::Elements(macs.sample_flops(sampler.evaluations(prior.schedule()))));
+        group.throughput(Throughput::Elements(
+            macs.sample_flops(STATES, sampler.evaluations(prior.schedule())),
+        ));
         group.bench_function(name, |b| {
             b.iter(|| {
                 let mut rngs: Vec<_> = (0..STATES as u64).map(rng::seeded).collect();

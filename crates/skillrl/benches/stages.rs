@@ -9,6 +9,7 @@
 //! | `sample_ddpm105`, `sample_ddim10` | 50 latents for each of 100 states ([`SupportSource`]) |
 //! | `q_step` | [`QLearner::update`], batch 128, 100 support latents, reference Q-net |
 //! | `policy_decision` | an LDCQ replanning step for 100 episodes ([`LdcqPolicy`]) |
+//! | `policy_decision_1` | the same for one episode: the latency of one decision |
 //!
 //! `cargo bench -p skillrl --bench stages -- [--stage NAME]... [--reps N] [--warmup N]` (every
 //! stage by default; 10 and 2). Prints one JSON line per stage: `side`, `stage`, `median_ms`,
@@ -55,7 +56,7 @@ struct Stage {
     flops: u64,
 }
 
-const STAGES: [&str; 7] = [
+const STAGES: [&str; 8] = [
     "vae_step",
     "prior_step_b32",
     "prior_step_b128",
@@ -63,6 +64,7 @@ const STAGES: [&str; 7] = [
     "sample_ddim10",
     "q_step",
     "policy_decision",
+    "policy_decision_1",
 ];
 
 fn build(name: &str) -> Stage {
@@ -82,7 +84,8 @@ fn build(name: &str) -> Stage {
         "sample_ddpm105" => sample(SamplerConfig::default()),
         "sample_ddim10" => sample(PriorSampling::default().sampler),
         "q_step" => q_step(),
-        "policy_decision" => policy_decision(),
+        "policy_decision" => policy_decision(STATES),
+        "policy_decision_1" => policy_decision(1),
         other => panic!("unknown stage `{other}`; the stages are {STAGES:?}"),
     }
 }
@@ -132,7 +135,7 @@ fn sample(sampler: SamplerConfig) -> Stage {
     let device = nn::device();
     let prior = prior_setup::prior(&device);
     let states = prior_setup::states(&device);
-    let flops = DenoiserMacs::reference().sample_flops(sampler.evaluations(prior.schedule()));
+    let flops = DenoiserMacs::reference().sample_flops(STATES, sampler.evaluations(prior.schedule()));
     Stage {
         flops,
         call: Box::new(move || {
@@ -179,7 +182,8 @@ fn q_step() -> Stage {
     }
 }
 
-fn policy_decision() -> Stage {
+/// An LDCQ replanning step for `episodes` episodes at once.
+fn policy_decision(episodes: usize) -> Stage {
     let device = nn::device();
     let vae_cfg = SkillVaeConfig::default();
     let vae = SkillVae::new(&vae_cfg, OBS, ACT, 0, &device).expect("a valid config");
@@ -202,13 +206,13 @@ fn policy_decision() -> Stage {
         device,
     )
     .expect("a valid policy");
-    let obs: Vec<f64> = (0..STATES * OBS).map(|i| (i as f64 * 0.37).sin()).collect();
-    let seeds: Vec<u64> = (0..STATES as u64).collect();
-    let mut actions = vec![0.0; STATES * ACT];
+    let obs: Vec<f64> = (0..episodes * OBS).map(|i| (i as f64 * 0.37).sin()).collect();
+    let seeds: Vec<u64> = (0..episodes as u64).collect();
+    let mut actions = vec![0.0; episodes * ACT];
     Stage {
-        flops: DenoiserMacs::reference().sample_flops(evaluations)
-            + 2 * support_flops(STATES, sampling.samples)
-            + 2 * STATES as u64 * vae_setup::decoder_macs(&vae_cfg),
+        flops: DenoiserMacs::reference().sample_flops(episodes, evaluations)
+            + 2 * support_flops(episodes, sampling.samples)
+            + 2 * episodes as u64 * vae_setup::decoder_macs(&vae_cfg),
         call: Box::new(move || {
             // A fresh episode batch: its first step is a replanning step.
             policy.reset(&seeds);

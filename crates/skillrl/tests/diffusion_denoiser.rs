@@ -117,15 +117,25 @@ fn condition_mask_really_changes_the_output() {
     assert!(max_abs_diff(unconditional, dropped_a) < 1e-5);
 }
 
-/// Off autodiff the blocks take the fused LayerNorm–FiLM–GELU pass; the prediction is the one
-/// the composed ops make on the autodiff device.
+/// Off autodiff on flex, a bound denoiser runs its body as one host pass over tiles of at most
+/// 64 latents; its predictions are the ones burn's composed ops make on the autodiff device, with
+/// and without the condition. 3 states × 100 latents make a full and a partial tile per state.
 #[test]
 fn inference_off_autodiff_matches_the_training_forward() {
     let net = net(4);
-    let (states, z_t) = (randn(5, [6, S]), randn(6, [6 * 8, Z]));
-    let train = Bound::new(&net, states.clone()).predict_x0(z_t.clone(), 12, true);
+    let (states, z_t) = (randn(5, [3, S]), randn(6, [3 * 100, Z]));
     let frozen = net.clone().valid();
-    let infer = Bound::new(&frozen, states.without_autodiff()).predict_x0(z_t.without_autodiff(), 12, true);
-    let diff = max_abs_diff(train, infer.to_device(&nn::device()));
-    assert!(diff < 1e-4, "inference vs training forward: {diff}");
+    let (train, infer) = (Bound::new(&net, states.clone()), Bound::new(&frozen, states.without_autodiff()));
+    let host = [true, false].map(|conditioned| {
+        let reference = train.predict_x0(z_t.clone(), 12, conditioned);
+        let host = infer
+            .predict_x0(z_t.clone().without_autodiff(), 12, conditioned)
+            .to_device(&nn::device());
+        let diff = max_abs_diff(reference, host.clone());
+        assert!(diff < 1e-4, "host pass vs training forward (conditioned {conditioned}): {diff}");
+        host
+    });
+    // Not a vacuous match: the host pass sees the condition.
+    let [cond, uncond] = host;
+    assert!(max_abs_diff(cond, uncond) > 1e-3, "the condition does not reach the host pass");
 }

@@ -59,11 +59,11 @@ impl DenoiserMacs {
         }
     }
 
-    /// FLOPs of drawing [`SAMPLES`] latents for each of [`STATES`] conditions with `evaluations`
+    /// FLOPs of drawing [`SAMPLES`] latents for each of `states` conditions with `evaluations`
     /// network calls and shared conditioning: the condition terms once per state, the time terms
     /// once per call, the rest per latent and call.
-    pub fn sample_flops(&self, evaluations: usize) -> u64 {
-        let (n, m, k) = (STATES as u64, SAMPLES as u64, evaluations as u64);
+    pub fn sample_flops(&self, states: usize, evaluations: usize) -> u64 {
+        let (n, m, k) = (states as u64, SAMPLES as u64, evaluations as u64);
         2 * (n * self.condition + k * (self.time + n * m * self.latent))
     }
 }

@@ -30,7 +30,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::nn::{self, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor};
+use rayon::prelude::*;
+
+use crate::nn::{self, Device, FrozenLinear, FrozenNorm, LayerNorm, LayerNormConfig, Linear, LinearConfig, Module, Tensor};
 
 /// Shape of a [`Denoiser`]. Defaults are the reference's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -301,35 +303,225 @@ impl Denoiser {
 /// The denoiser bound to a batch of condition rows: what a sampler drives. The latents of a call
 /// are grouped by condition row (`[row 0 sample 0, row 0 sample 1, …, row 1 sample 0, …]`), as
 /// many per row as the call brings.
+///
+/// On flex without autodiff (every sampling call on the CPU) the body runs as one host pass over
+/// tiles of latents ([`HostBody`]); elsewhere through burn's ops.
 pub struct Bound<'a> {
     net: &'a Denoiser,
-    cond: Condition,
-    uncond: Condition,
+    terms: BoundTerms,
+}
+
+/// The condition terms of a [`Bound`], for ∅ (one row) and for the bound rows.
+enum BoundTerms {
+    Tensors {
+        cond: Condition,
+        uncond: Condition,
+    },
+    Host {
+        body: Box<HostBody>,
+        cond: HostCondition,
+        uncond: HostCondition,
+    },
 }
 
 impl<'a> Bound<'a> {
     /// Binds `net` to the condition rows `cond` `[N, C]`.
     pub fn new(net: &'a Denoiser, cond: Tensor<2>) -> Self {
         let device = cond.device();
-        Bound {
-            cond: net.condition(cond, None),
-            uncond: net.unconditioned(1, &device),
-            net,
-        }
+        let (cond, uncond) = (net.condition(cond, None), net.unconditioned(1, &device));
+        let terms = if nn::flex::runs_on_flex_without_autodiff(&device) {
+            BoundTerms::Host {
+                body: Box::new(HostBody::new(net)),
+                cond: HostCondition::new(&cond),
+                uncond: HostCondition::new(&uncond),
+            }
+        } else {
+            BoundTerms::Tensors { cond, uncond }
+        };
+        Bound { net, terms }
     }
 }
 
 impl super::X0Predictor for Bound<'_> {
     fn predict_x0(&self, z_t: Tensor<2>, t: usize, conditioned: bool) -> Tensor<2> {
         let [rows, z] = z_t.dims();
-        let time = self.net.time(Tensor::from_data([t as f32], &z_t.device()));
-        let (cond, n) = if conditioned {
-            (&self.cond, self.cond.len())
-        } else {
-            // ∅ is the same for every row: one condition row broadcast over all latents.
-            (&self.uncond, 1)
-        };
-        assert_eq!(rows % n, 0, "{rows} latents do not split over {n} condition rows");
-        self.net.forward(z_t.reshape([n, rows / n, z]), cond, &time).reshape([rows, z])
+        let device = z_t.device();
+        let time = self.net.time(Tensor::from_data([t as f32], &device));
+        match &self.terms {
+            BoundTerms::Tensors { cond, uncond } => {
+                // ∅ is the same for every row: one condition row broadcast over all latents.
+                let cond = if conditioned { cond } else { uncond };
+                let n = cond.len();
+                assert_eq!(rows % n, 0, "{rows} latents do not split over {n} condition rows");
+                self.net.forward(z_t.reshape([n, rows / n, z]), cond, &time).reshape([rows, z])
+            }
+            BoundTerms::Host { body, cond, uncond } => {
+                assert_eq!(rows % cond.rows, 0, "{rows} latents do not split over {} condition rows", cond.rows);
+                let group = rows / cond.rows;
+                let cond = if conditioned { cond } else { uncond };
+                let x0 = body.forward(&nn::to_vec(z_t), cond, &HostTime::new(&time), group);
+                nn::tensor_from(&x0, [rows, z], &device)
+            }
+        }
     }
+}
+
+/// A [`Condition`] copied to the host: per block, the terms `[N·d]` of its N rows.
+struct HostCondition {
+    rows: usize,
+    terms: Vec<Vec<f32>>,
+}
+
+impl HostCondition {
+    fn new(cond: &Condition) -> Self {
+        HostCondition {
+            rows: cond.len(),
+            terms: cond.terms.iter().map(|t| nn::to_vec(t.clone())).collect(),
+        }
+    }
+}
+
+/// A one-step [`Time`] copied to the host: per block, (1 + scale, shift) `[d]` each.
+struct HostTime(Vec<[Vec<f32>; 2]>);
+
+impl HostTime {
+    fn new(time: &Time) -> Self {
+        HostTime(
+            time.terms
+                .iter()
+                .map(|(scale, shift)| [nn::to_vec(scale.clone()), nn::to_vec(shift.clone())])
+                .collect(),
+        )
+    }
+}
+
+/// Latents per task of the host pass: every intermediate of a tile (at most 128 wide) then takes
+/// 32 KiB, so that a tile's whole trip through the network stays in this CPU's L2. Tiles of 64,
+/// 128 and 256 rows measured within 15% of each other (DDIM-10 for 100 × 50 latents).
+const TILE_ROWS: usize = 64;
+
+/// The denoiser's body (input layer, blocks, levels, output layer) frozen on the host: the
+/// network of [`Denoiser::forward`] with the same arithmetic, run tile by tile.
+struct HostBody {
+    input: FrozenLinear,
+    down: Vec<FrozenLinear>,
+    up: Vec<FrozenLinear>,
+    level_norms: Vec<FrozenNorm>,
+    /// Per block: the x half of fc1, fc2, and the block's norm.
+    blocks: Vec<(FrozenLinear, FrozenLinear, FrozenNorm)>,
+    output: FrozenLinear,
+}
+
+impl HostBody {
+    fn new(net: &Denoiser) -> Self {
+        let frozen = |l: &Vec<Linear>| l.iter().map(FrozenLinear::new).collect();
+        HostBody {
+            input: FrozenLinear::new(&net.input),
+            down: frozen(&net.down),
+            up: frozen(&net.up),
+            level_norms: net.level_norms.iter().map(FrozenNorm::new).collect(),
+            blocks: net
+                .blocks
+                .iter()
+                .map(|b| {
+                    let fc1_x = FrozenLinear::input_rows(&b.fc1, 0, b.width());
+                    (fc1_x, FrozenLinear::new(&b.fc2), FrozenNorm::new(&b.norm))
+                })
+                .collect(),
+            output: FrozenLinear::new(&net.output),
+        }
+    }
+
+    /// x̂₀ for the latents `z` `[R, Z]`, grouped by the condition rows of `cond`, at `time`.
+    ///
+    /// The tiles never straddle two groups of `group` latents (one state's samples): each group
+    /// is cut into tiles from its first latent. A latent's arithmetic, gemm's blocking included,
+    /// then does not depend on which other states share the call, so that an episode's actions do
+    /// not depend on its batch (`tests/diffusion_prior.rs`), in the ∅ pass as well.
+    fn forward(&self, z: &[f32], cond: &HostCondition, time: &HostTime, group: usize) -> Vec<f32> {
+        let z_dim = self.output.output();
+        let rows = z.len() / z_dim;
+        assert_eq!(rows % cond.rows, 0, "{rows} latents do not split over {} condition rows", cond.rows);
+        assert_eq!(rows % group, 0, "{rows} latents do not split into groups of {group}");
+        let per_cond_row = rows / cond.rows;
+        let tiles: Vec<(usize, usize)> = (0..rows)
+            .step_by(group)
+            .flat_map(|g| {
+                (g..g + group)
+                    .step_by(TILE_ROWS)
+                    .map(move |start| (start, TILE_ROWS.min(g + group - start)))
+            })
+            .collect();
+        let outputs: Vec<Vec<f32>> = tiles
+            .par_iter()
+            .map(|&(start, len)| {
+                let mut out = vec![0.0f32; len * z_dim];
+                let cond_row = |i: usize| (start + i) / per_cond_row;
+                self.tile(&z[start * z_dim..(start + len) * z_dim], &mut out, &cond_row, cond, time);
+                out
+            })
+            .collect();
+        outputs.concat()
+    }
+
+    /// [`Denoiser::forward`] for one tile of latents; `cond_row(i)` is the condition row of the
+    /// tile's latent i.
+    fn tile(&self, z: &[f32], out: &mut [f32], cond_row: &dyn Fn(usize) -> usize, cond: &HostCondition, time: &HostTime) {
+        let levels = self.down.len() + 1;
+        let run = |i: usize, x: &[f32]| self.block(i, x, cond_row, cond, time);
+        let level = |i: usize, linear: &FrozenLinear, x: &[f32]| {
+            let mut y = self.linear(linear, x);
+            let d = linear.output();
+            y.chunks_mut(d).for_each(|row| self.level_norms[i].gelu_row(row, None));
+            y
+        };
+
+        let x0 = self.linear(&self.input, z);
+        let mut skips = vec![run(0, &x0)];
+        for i in 1..levels {
+            let x = level(i, &self.down[i - 1], &skips[i - 1]);
+            skips.push(run(i, &x));
+        }
+        let mut u = skips[levels - 1].clone();
+        for (k, i) in (0..levels - 1).rev().enumerate() {
+            let mut x = level(i, &self.up[i], &u);
+            add(&mut x, &skips[i]);
+            u = run(levels + k, &x);
+        }
+        add(&mut u, &x0);
+        let u = run(2 * levels - 1, &u);
+        self.output.forward(&u, out);
+    }
+
+    /// `linear` applied to the rows of `x`, into a new buffer.
+    fn linear(&self, linear: &FrozenLinear, x: &[f32]) -> Vec<f32> {
+        let mut y = vec![0.0f32; x.len() / linear.input() * linear.output()];
+        linear.forward(x, &mut y);
+        y
+    }
+
+    /// [`ResBlock::forward`] of block `i` on the tile `x`.
+    fn block(&self, i: usize, x: &[f32], cond_row: &dyn Fn(usize) -> usize, cond: &HostCondition, time: &HostTime) -> Vec<f32> {
+        let (fc1_x, fc2, norm) = &self.blocks[i];
+        let d = fc2.output();
+        let c = &cond.terms[i];
+        let [scale, shift] = &time.0[i];
+        let mut h = self.linear(fc1_x, x);
+        for (r, row) in h.chunks_mut(d).enumerate() {
+            let k = cond_row(r);
+            add(row, &c[k * d..(k + 1) * d]);
+            norm.gelu_row(row, Some([scale, shift]));
+        }
+        let mut y = self.linear(fc2, &h);
+        for (row, x) in y.chunks_mut(d).zip(x.chunks(d)) {
+            norm.gelu_row(row, None);
+            add(row, x);
+        }
+        y
+    }
+}
+
+/// `a += b`, elementwise.
+fn add(a: &mut [f32], b: &[f32]) {
+    a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
 }

@@ -8,11 +8,12 @@
 //!
 //! # Our own flex ops
 //!
-//! Where profiles showed flex's composed kernels far from this CPU's speed, one fused operation
-//! with a hand-written backward pass replaces them, registered through burn's backend-extension
-//! mechanism: so far a whole GRU direction ([`gru_kernel`]). It runs wherever the device is flex
-//! ([`flex::runs_on_flex`]); other backends keep burn's ops, and the tests check the fused op
-//! against them.
+//! Where profiles showed flex's composed kernels far from this CPU's speed, our own operations
+//! replace them, registered through burn's backend-extension mechanism: a whole GRU direction
+//! with a hand-written backward pass ([`gru_kernel`]), and the inference-only LayerNorm–GELU pass
+//! ([`norm_gelu`]). They run wherever the device is flex ([`flex::runs_on_flex`]); other backends
+//! keep burn's ops, and the tests check ours against them. For whole-network inference passes on
+//! the host, [`frozen`] copies trained layers into plain arrays.
 //!
 //! # Determinism
 //!
@@ -26,8 +27,10 @@
 //! [`standard_normal`] instead, which is deterministic per stream and the same on every backend.
 
 pub mod checkpoint;
+pub mod dense;
 pub mod embed;
 pub mod flex;
+pub mod frozen;
 pub mod gaussian;
 pub mod gaussian_mlp;
 pub mod gru;
@@ -46,6 +49,7 @@ pub use burn::tensor::{Bool, Device, Distribution, Gradients, Int, Shape, Tensor
 
 pub use checkpoint::{load, save};
 pub use embed::sinusoidal;
+pub use frozen::{FrozenLinear, FrozenNorm};
 pub use gaussian::{DiagGaussian, GaussianHead, GaussianHeadConfig, kl};
 pub use gaussian_mlp::{GaussianMlp, GaussianMlpConfig};
 pub use gru::{Gru, GruConfig};

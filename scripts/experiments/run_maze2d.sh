@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The issue-5 and issue-6 results: LDCQ, BCQ-H, LDCP, LDGC, BC, OPOSM and VQSkills (CEM and
+# The issue-3, 5 and 6 results: LDCQ, BCQ-H, LDCP, LDGC, BC, skill-BC, OPOSM and VQSkills (CEM and
 # exhaustive search) with `skillrl run` on the maze2d tasks, each seed's runs sharing the stages
 # they have in common (one VAE, one prior, one VQ model), then `skillrl report` over every
 # finished run of the preset into docs/results/maze2d-<preset>.md (+ curves). Finished stages and
@@ -10,7 +10,7 @@ set -euo pipefail
 preset=$1; seeds=$2; tasks=$3
 # SKILLRL_BIN: a copy of the binary, so that rebuilding during a long batch cannot change it.
 bin=${SKILLRL_BIN:-target/release/skillrl}
-algos=${ALGOS:-ldcq,bcq-h,ldcp,ldgc,bc,oposm,vq-cem,vq-search}
+algos=${ALGOS:-ldcq,bcq-h,ldcp,ldgc,bc,skill-bc,oposm,vq-cem,vq-search}
 for seed in $seeds; do
   for task in $tasks; do
     /usr/bin/time -f "$task seed $seed: %e s wall, %M KB max RSS" \

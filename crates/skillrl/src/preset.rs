@@ -109,18 +109,51 @@ mod tests {
                 for algo in Algo::ALL {
                     let preset = lookup(name, task, algo).unwrap();
                     assert!(preset.files[0].ends_with("maze2d.toml"), "{:?}", preset.files);
-                    // Every stage the presets configure must pass its own checks.
-                    let c = &preset.config;
-                    c.vae.validate().unwrap();
-                    c.prior.validate().unwrap();
-                    c.goal_prior.validate().unwrap();
-                    c.vq.validate().unwrap();
-                    c.q.validate().unwrap();
-                    c.bc.train.validate().unwrap();
+                    validate_stages(&preset.config);
                 }
             }
         }
         assert_eq!(names(), vec!["cpu", DEFAULT, "quick"]);
+    }
+
+    /// Every stage a config sets must pass its own checks.
+    fn validate_stages(c: &UserConfig) {
+        c.vae.validate().unwrap();
+        c.prior.validate().unwrap();
+        c.goal_prior.validate().unwrap();
+        c.vq.validate().unwrap();
+        c.q.validate().unwrap();
+        c.bc.train.validate().unwrap();
+    }
+
+    #[test]
+    fn every_study_file_layers_over_every_preset_and_changes_one() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/study");
+        let mut files: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|entry| entry.unwrap().path())
+            .filter(|path| path.extension().is_some_and(|ext| ext == "toml"))
+            .collect();
+        files.sort();
+        assert!(files.len() >= 3, "{files:?}");
+        for file in files {
+            // A file may restate one preset's value (the default preset has 2 encoder layers
+            // already), but one that changes no preset measures nothing.
+            let mut changes_a_preset = false;
+            for name in names() {
+                let source = crate::experiment::ConfigSource {
+                    preset: Some(name.to_string()),
+                    file: Some(file.clone()),
+                    set: Vec::new(),
+                };
+                for algo in Algo::ALL {
+                    let over = source.load("maze2d-umaze-v1", algo).unwrap();
+                    validate_stages(&over);
+                    changes_a_preset |= over != lookup(name, "maze2d-umaze-v1", algo).unwrap().config;
+                }
+            }
+            assert!(changes_a_preset, "{} changes no preset", file.display());
+        }
     }
 
     #[test]

@@ -54,7 +54,11 @@ pub struct SkillVaeConfig {
     /// Width of every hidden layer and of the GRU (256 in both).
     pub hidden: usize,
     /// Stacked bidirectional GRU layers of the encoder. The thesis says 2, the reference code
-    /// runs 4; 2 is the default because it halves the encoder's cost (the dominant one).
+    /// runs 4. Measured on maze2d-umaze-v1 at the quick budget (1,500 steps, 128 units, 3 seeds,
+    /// `scripts/experiments/encoder_layers.sh`): 1, 2 and 4 layers reach the same validation loss
+    /// (0.971, 0.972, 0.976) and skill-BC score (−14.3, −14.2, −14.6) in 140, 213 and 377 s per
+    /// VAE (medians). So the presets run 1; the default keeps the thesis' 2, about half the
+    /// encoder cost of the reference's 4 and no worse in that measurement.
     pub encoder_layers: usize,
     /// How the encoder pools over time. Default `final-hidden`: the reference's `last-step`
     /// wastes the backward direction's whole pass on a one-step summary.

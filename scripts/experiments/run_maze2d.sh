@@ -19,3 +19,5 @@ for seed in $seeds; do
 done
 mkdir -p docs/results
 $bin report runs/*-"$preset"-s* --out docs/results/maze2d-"$preset".md
+# Each finished run's record outlives runs/ (see archive_runs.sh).
+scripts/experiments/archive_runs.sh runs/*-"$preset"-s*

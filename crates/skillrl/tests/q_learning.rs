@@ -372,7 +372,9 @@ fn fitted_q_reaches_the_chains_fixed_point() {
     let mut learner = QLearner::new(&cfg, 3, 2, 5, &dev).unwrap();
     let batch = chain_batch();
     let mut last = None;
-    for _ in 0..1_500 {
+    // 1,500 updates left the second net 0.02 short on one build and within 0.01 on another (a
+    // rounding change in the LayerNorm-GELU pass); by 3,000 both nets sit within 1e-4 of it.
+    for _ in 0..3_000 {
         last = Some(learner.update(&batch, &[1.0; 4]).unwrap());
     }
     let last = last.unwrap();
@@ -382,7 +384,7 @@ fn fitted_q_reaches_the_chains_fixed_point() {
         let q = to_vec(learner.online(j).forward(states.clone(), latents.clone()));
         println!("net {j}: Q = {q:?}, closed form {CHAIN_Q:?}");
         for (i, (&got, &want)) in q.iter().zip(&CHAIN_Q).enumerate() {
-            assert!((f64::from(got) - want).abs() < 0.01, "net {j}, c{i}: Q = {got}, want {want}");
+            assert!((f64::from(got) - want).abs() < 1e-3, "net {j}, c{i}: Q = {got}, want {want}");
         }
     }
     println!("last update: loss {:.2e} / {:.2e}", last.loss0, last.loss1);

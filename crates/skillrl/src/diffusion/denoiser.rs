@@ -27,6 +27,10 @@
 //! times instead of n·m, and the time work once per step. Training uses the same path with one
 //! sample per condition, so there is one implementation of the network.
 
+use std::collections::HashMap;
+use std::fmt;
+use std::sync::{Arc, Mutex, PoisonError};
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -305,38 +309,60 @@ impl Denoiser {
 /// many per row as the call brings.
 ///
 /// On flex without autodiff (every sampling call on the CPU) the body runs as one host pass over
-/// tiles of latents ([`HostBody`]); elsewhere through burn's ops.
+/// tiles of latents ([`HostNet`]); elsewhere through burn's ops.
 pub struct Bound<'a> {
     net: &'a Denoiser,
-    terms: BoundTerms,
+    terms: BoundTerms<'a>,
 }
 
 /// The condition terms of a [`Bound`], for ∅ (one row) and for the bound rows.
-enum BoundTerms {
-    Tensors {
-        cond: Condition,
-        uncond: Condition,
-    },
-    Host {
-        body: Box<HostBody>,
-        cond: HostCondition,
-        uncond: HostCondition,
-    },
+enum BoundTerms<'a> {
+    Tensors { cond: Condition, uncond: Condition },
+    Host { host: HostRef<'a>, cond: HostCondition },
+}
+
+/// A [`HostNet`] of the bound call's own, or one that outlives it.
+enum HostRef<'a> {
+    Owned(Box<HostNet>),
+    Shared(&'a HostNet),
+}
+
+impl HostRef<'_> {
+    fn get(&self) -> &HostNet {
+        match self {
+            HostRef::Owned(host) => host,
+            HostRef::Shared(host) => host,
+        }
+    }
 }
 
 impl<'a> Bound<'a> {
-    /// Binds `net` to the condition rows `cond` `[N, C]`.
+    /// Binds `net` to the condition rows `cond` `[N, C]`, freezing what the host pass needs for
+    /// this binding alone (see [`Bound::with_host`] to keep it).
     pub fn new(net: &'a Denoiser, cond: Tensor<2>) -> Self {
-        let device = cond.device();
-        let (cond, uncond) = (net.condition(cond, None), net.unconditioned(1, &device));
-        let terms = if nn::flex::runs_on_flex_without_autodiff(&device) {
-            BoundTerms::Host {
-                body: Box::new(HostBody::new(net)),
+        let host = nn::flex::runs_on_flex_without_autodiff(&cond.device()).then(|| HostRef::Owned(Box::new(HostNet::new(net))));
+        Self::bind(net, cond, host)
+    }
+
+    /// [`Bound::new`] with the host pass's frozen parts from `host` (made by [`HostNet::new`] of
+    /// the same `net`), which then serve every binding, on flex without autodiff; elsewhere
+    /// `host` is not read.
+    pub fn with_host(net: &'a Denoiser, cond: Tensor<2>, host: &'a HostNet) -> Self {
+        let host = nn::flex::runs_on_flex_without_autodiff(&cond.device()).then_some(HostRef::Shared(host));
+        Self::bind(net, cond, host)
+    }
+
+    fn bind(net: &'a Denoiser, cond: Tensor<2>, host: Option<HostRef<'a>>) -> Self {
+        let cond = net.condition(cond, None);
+        let terms = match host {
+            Some(host) => BoundTerms::Host {
+                host,
                 cond: HostCondition::new(&cond),
-                uncond: HostCondition::new(&uncond),
+            },
+            None => {
+                let uncond = net.unconditioned(1, &cond.terms[0].device());
+                BoundTerms::Tensors { cond, uncond }
             }
-        } else {
-            BoundTerms::Tensors { cond, uncond }
         };
         Bound { net, terms }
     }
@@ -346,23 +372,63 @@ impl super::X0Predictor for Bound<'_> {
     fn predict_x0(&self, z_t: Tensor<2>, t: usize, conditioned: bool) -> Tensor<2> {
         let [rows, z] = z_t.dims();
         let device = z_t.device();
-        let time = self.net.time(Tensor::from_data([t as f32], &device));
         match &self.terms {
             BoundTerms::Tensors { cond, uncond } => {
+                let time = self.net.time(Tensor::from_data([t as f32], &device));
                 // ∅ is the same for every row: one condition row broadcast over all latents.
                 let cond = if conditioned { cond } else { uncond };
                 let n = cond.len();
                 assert_eq!(rows % n, 0, "{rows} latents do not split over {n} condition rows");
                 self.net.forward(z_t.reshape([n, rows / n, z]), cond, &time).reshape([rows, z])
             }
-            BoundTerms::Host { body, cond, uncond } => {
+            BoundTerms::Host { host, cond } => {
                 assert_eq!(rows % cond.rows, 0, "{rows} latents do not split over {} condition rows", cond.rows);
                 let group = rows / cond.rows;
-                let cond = if conditioned { cond } else { uncond };
-                let x0 = body.forward(&nn::to_vec(z_t), cond, &HostTime::new(&time), group);
+                let host = host.get();
+                let cond = if conditioned { cond } else { &host.uncond };
+                let time = host.time(self.net, t, &device);
+                let x0 = host.body.forward(&nn::to_vec(z_t), cond, &time, group);
                 nn::tensor_from(&x0, [rows, z], &device)
             }
         }
+    }
+}
+
+/// The parts of a [`Denoiser`] that the host pass needs beside the condition rows, frozen once:
+/// the body, the ∅ terms, and every step's time terms from the step's first use. A
+/// [`super::LatentPrior`] keeps one for its lifetime (its weights never change), so that a
+/// decision pays neither the weight copies nor the time embedding: through burn that is one-row
+/// Linears whose gemm packs the whole weight on every call, 40% of one episode's decision.
+pub struct HostNet {
+    body: HostBody,
+    uncond: HostCondition,
+    times: Mutex<HashMap<usize, Arc<HostTime>>>,
+}
+
+impl HostNet {
+    /// The frozen parts of `net` (on flex without autodiff, where [`Bound`] reads them).
+    pub fn new(net: &Denoiser) -> Self {
+        let device = net.output.weight.val().device();
+        HostNet {
+            body: HostBody::new(net),
+            uncond: HostCondition::new(&net.unconditioned(1, &device)),
+            times: Mutex::default(),
+        }
+    }
+
+    /// The time terms of step `t`, computed by `net` the first time.
+    fn time(&self, net: &Denoiser, t: usize, device: &Device) -> Arc<HostTime> {
+        let mut times = self.times.lock().unwrap_or_else(PoisonError::into_inner);
+        let time = times
+            .entry(t)
+            .or_insert_with(|| Arc::new(HostTime::new(&net.time(Tensor::from_data([t as f32], device)))));
+        Arc::clone(time)
+    }
+}
+
+impl fmt::Debug for HostNet {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("HostNet").finish_non_exhaustive()
     }
 }
 
@@ -397,7 +463,9 @@ impl HostTime {
 
 /// Latents per task of the host pass: every intermediate of a tile (at most 128 wide) then takes
 /// 32 KiB, so that a tile's whole trip through the network stays in this CPU's L2. Tiles of 64,
-/// 128 and 256 rows measured within 15% of each other (DDIM-10 for 100 × 50 latents).
+/// 128 and 256 rows measured within 15% of each other (DDIM-10 for 100 × 50 latents). Cutting one
+/// state's 50 latents into two tiles, so that a single episode's decision used both cores,
+/// measured no faster (the second worker's wake-up costs what the halved tile saves).
 const TILE_ROWS: usize = 64;
 
 /// The denoiser's body (input layer, blocks, levels, output layer) frozen on the host: the

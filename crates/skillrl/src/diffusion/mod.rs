@@ -11,7 +11,7 @@ pub mod sampler;
 pub mod schedule;
 pub mod train;
 
-pub use denoiser::{Bound, Denoiser, DenoiserConfig};
+pub use denoiser::{Bound, Denoiser, DenoiserConfig, HostNet};
 pub use prior::{LatentPrior, PriorSampling};
 pub use sampler::{DdpmVariance, SamplerConfig, SamplerKind, sample, sample_n};
 pub use schedule::{AlphaBarMode, BetaSchedule, Schedule, ScheduleConfig};

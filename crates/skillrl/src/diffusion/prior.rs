@@ -1,11 +1,13 @@
 //! A trained diffusion prior as its users see it: the denoiser with its schedule, drawing latents
 //! for a batch of conditions (LDGC, LDCP, LDCQ's support sets, the latent figure).
 
+use std::sync::OnceLock;
+
 use serde::{Deserialize, Serialize};
 
 use super::sampler::{self, SamplerConfig, SamplerKind};
 use super::schedule::Schedule;
-use super::{Bound, Denoiser};
+use super::{Bound, Denoiser, HostNet};
 use crate::error::{Error, Result};
 use crate::nn::{self, Module, Tensor};
 use crate::rng::Rng;
@@ -15,12 +17,18 @@ use crate::rng::Rng;
 pub struct LatentPrior {
     net: Denoiser,
     schedule: Schedule,
+    /// The host pass's frozen parts of `net`, made by the first sampling call on the CPU.
+    host: OnceLock<HostNet>,
 }
 
 impl LatentPrior {
     /// The prior of a trained `net` on `schedule`.
     pub fn new(net: Denoiser, schedule: Schedule) -> Self {
-        LatentPrior { net, schedule }
+        LatentPrior {
+            net,
+            schedule,
+            host: OnceLock::new(),
+        }
     }
 
     /// The network.
@@ -59,7 +67,11 @@ impl LatentPrior {
         let rows = n / rngs.len() * samples;
         let z = net.z_dim();
         let noise: Vec<Tensor<2>> = rngs.iter_mut().map(|r| nn::standard_normal(r, [rows, z], &cond.device())).collect();
-        let bound = Bound::new(&net, cond);
+        let bound = if nn::flex::runs_on_flex_without_autodiff(&cond.device()) {
+            Bound::with_host(&net, cond, self.host.get_or_init(|| HostNet::new(&net)))
+        } else {
+            Bound::new(&net, cond)
+        };
         let latents = sampler::sample_grouped(&bound, &self.schedule, sampler, Tensor::cat(noise, 0), rngs);
         Ok(latents.to_device(&device))
     }

@@ -158,28 +158,28 @@ pub(crate) fn norm_gelu_in_place(y: &mut [f32], norm: [&[f32]; 2], film: Option<
             return unsafe { norm_gelu_avx2(y, norm, film) };
         }
     }
-    norm_gelu_row(y, norm, film);
+    norm_gelu_row::<false>(y, norm, film);
 }
 
-/// [`norm_gelu_row`] compiled for AVX-512F.
+/// [`norm_gelu_row`] compiled for AVX-512F (which brings FMA).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn norm_gelu_avx512(y: &mut [f32], norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
-    norm_gelu_row(y, norm, film);
+    norm_gelu_row::<true>(y, norm, film);
 }
 
 /// [`norm_gelu_row`] compiled for AVX2: the builds target baseline x86-64 (SSE2), where the row
 /// loops vectorise only 4 wide.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn norm_gelu_avx2(y: &mut [f32], norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
-    norm_gelu_row(y, norm, film);
+    norm_gelu_row::<true>(y, norm, film);
 }
 
 /// The row pass, written so that every loop vectorises: sums over independent lanes, and a
 /// branch-free GELU whose erf and exp are polynomials rather than libm calls.
 #[inline(always)]
-fn norm_gelu_row(y: &mut [f32], [gamma, beta]: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+fn norm_gelu_row<const FMA: bool>(y: &mut [f32], [gamma, beta]: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
     let n = y.len() as f32;
     let mean = lane_sum(y, |v| v) / n;
     let var = lane_sum(y, |v| (v - mean) * (v - mean)) / n;
@@ -188,12 +188,12 @@ fn norm_gelu_row(y: &mut [f32], [gamma, beta]: [&[f32]; 2], film: Option<[&[f32]
     match film {
         Some([scale, shift]) => {
             for (((y, g), b), (s, t)) in normed.zip(scale.iter().zip(shift)) {
-                *y = gelu(((*y - mean) * inv * g + b) * s + t);
+                *y = gelu::<FMA>(madd::<FMA>(madd::<FMA>((*y - mean) * inv, *g, *b), *s, *t));
             }
         }
         None => {
             for ((y, g), b) in normed {
-                *y = gelu((*y - mean) * inv * g + b);
+                *y = gelu::<FMA>(madd::<FMA>((*y - mean) * inv, *g, *b));
             }
         }
     }
@@ -215,42 +215,49 @@ fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     acc.iter().sum::<f32>() + rest
 }
 
+/// a·b + c, fused into one rounding where the row pass is compiled with FMA (where it is not,
+/// `mul_add` would be a libm call).
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
 /// GELU(u) = u·Φ(u) with the erf below.
 #[inline(always)]
-fn gelu(u: f32) -> f32 {
-    0.5 * u * (1.0 + erf(u * std::f32::consts::FRAC_1_SQRT_2))
+fn gelu<const FMA: bool>(u: f32) -> f32 {
+    0.5 * u * (1.0 + erf::<FMA>(u * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 /// erf by Abramowitz & Stegun 7.1.26: |error| < 1.5e-7 everywhere.
 #[inline(always)]
-fn erf(x: f32) -> f32 {
+fn erf<const FMA: bool>(x: f32) -> f32 {
     const P: f32 = 0.327_591_1;
     const A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_8, -1.453_152_1, 1.061_405_4];
-    let t = 1.0 / (1.0 + P * x.abs());
-    let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
-    (1.0 - poly * exp_non_positive(-x * x)).copysign(x)
+    let t = 1.0 / madd::<FMA>(P, x.abs(), 1.0);
+    let poly = t * madd::<FMA>(t, madd::<FMA>(t, madd::<FMA>(t, madd::<FMA>(t, A[4], A[3]), A[2]), A[1]), A[0]);
+    (1.0 - poly * exp_non_positive::<FMA>(-x * x)).copysign(x)
 }
 
 /// eˣ for x ≤ 0 (relative error ≈ 1e-7; 0 below e⁻⁸⁷, where f32 has no normal numbers left):
 /// x = n·ln 2 + r with |r| ≤ ln 2 / 2, eʳ by its degree-6 minimax polynomial (Cephes' `expf`
 /// coefficients), 2ⁿ by writing the exponent bits. No branches, so it vectorises.
 #[inline(always)]
-fn exp_non_positive(x: f32) -> f32 {
+fn exp_non_positive<const FMA: bool>(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
     // Adding 1.5·2²³ rounds to an integer in the low mantissa bits, without a libm call.
     const ROUND: f32 = 12_582_912.0;
     let x = x.max(-87.0);
-    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let shifted = madd::<FMA>(x, std::f32::consts::LOG2_E, ROUND);
     let n = shifted - ROUND;
-    let r = x - n * LN2_HI - n * LN2_LO;
+    let r = madd::<FMA>(-n, LN2_LO, madd::<FMA>(-n, LN2_HI, x));
     let p = 1.987_569_1e-4;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 0.5;
-    let e_r = p * r * r + r + 1.0;
+    let p = madd::<FMA>(p, r, 1.398_199_9e-3);
+    let p = madd::<FMA>(p, r, 8.333_452e-3);
+    let p = madd::<FMA>(p, r, 4.166_579_6e-2);
+    let p = madd::<FMA>(p, r, 1.666_666_5e-1);
+    let p = madd::<FMA>(p, r, 0.5);
+    let e_r = madd::<FMA>(p * r, r, r) + 1.0;
     // The low bits of `shifted` hold n + 2²² (two's complement for negative n).
     let n_int = (shifted.to_bits() as i32) - 0x4B40_0000;
     e_r * f32::from_bits(((n_int + 127) << 23) as u32)
@@ -260,17 +267,21 @@ fn exp_non_positive(x: f32) -> f32 {
 mod tests {
     use super::exp_non_positive;
 
-    /// Against f64's exp on a fine grid of [-87, 0], and 0-ish below it.
+    /// Against f64's exp on a fine grid of [-87, 0], and 0-ish below it, with and without FMA.
     #[test]
     fn exp_matches_libm_to_f32_precision() {
-        let worst = (0..=870_000)
-            .map(|i| -(i as f32) * 1e-4)
-            .map(|x| {
-                let exact = f64::from(x).exp();
-                (f64::from(exp_non_positive(x)) - exact).abs() / exact
-            })
-            .fold(0.0, f64::max);
-        assert!(worst < 3e-7, "relative error {worst}");
-        assert!(exp_non_positive(-200.0) < 1e-37);
+        fn check<const FMA: bool>() {
+            let worst = (0..=870_000)
+                .map(|i| -(i as f32) * 1e-4)
+                .map(|x| {
+                    let exact = f64::from(x).exp();
+                    (f64::from(exp_non_positive::<FMA>(x)) - exact).abs() / exact
+                })
+                .fold(0.0, f64::max);
+            assert!(worst < 3e-7, "FMA {FMA}: relative error {worst}");
+            assert!(exp_non_positive::<FMA>(-200.0) < 1e-37);
+        }
+        check::<false>();
+        check::<true>();
     }
 }

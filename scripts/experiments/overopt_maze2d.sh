@@ -17,8 +17,10 @@
 # dataset, 2 episodes, on cores shared with other jobs (load average about 4), so treat the numbers
 # as upper bounds to within 2x:
 #   training   OPOSM's VAE: 100 steps in 17.6 s, so its 5000 steps take about 15 min. A VQ model at
-#              the library's default size (the presets have no [vq] section: hidden 256, 2 GRU
-#              layers, batch 128, 10,000 steps): 40 steps in 114 s, so up to 8 h per k, 40 h for five.
+#              the library's default size (hidden 256, 2 GRU layers, batch 128, 10,000 steps):
+#              40 steps in 114 s, so up to 8 h per k. Measured later, at full scale: with the cpu
+#              preset's [vq] section (hidden 128, 1 layer, batch 64, 5,000 steps) a VQ model took
+#              428-516 s and OPOSM's VAE 405-488 s on maze2d-large-v1 (run_maze2d.sh, seeds 0-2).
 #   planning   OPOSM CEM, 2 episodes of 800 steps (80 replans): 100x10 11.4 s, 1000x10 64.6 s,
 #              100x100 161 s, 10000x1 175 s, i.e. 40-110 µs per candidate and iteration.
 #              VQ-CEM: 100x10 on 10 episodes took 145 s against OPOSM's 46 s, about 3x.
@@ -26,8 +28,10 @@
 #              CEM 100x10       OPOSM 3-7 min,    VQ 8-22 min each
 #              CEM 1000x100     OPOSM 4-12 h,     VQ 13-37 h each   (LONG=1000x100: 3-8 days in all)
 #              CEM 10000x1000   OPOSM 19-51 days, VQ 2-5 months each
-#   The thesis' long budget is out of reach on a CPU (one to two years for the six long cells);
-#   the training and the short column take about two days, nearly all of it the VQ models.
+#   The thesis' long budget is out of reach on a CPU (one to two years for the six long cells).
+#   At the cpu preset the five VQ models take about 40 min (about 8 min each, see above) and the
+#   short column about half an hour more (100 episodes of 100x10 took 396-431 s for OPOSM and
+#   437-614 s for VQ-CEM in run_maze2d.sh).
 set -euo pipefail
 preset=${1:-cpu}
 seed=${2:-0}

@@ -1,7 +1,9 @@
 //! The denoiser network: the reference's architecture and size, the shared-conditioning path
 //! against the naive one, and the classifier-free-guidance mask.
 
-use skillrl::diffusion::{Bound, Denoiser, DenoiserConfig, HostNet, X0Predictor};
+use std::sync::OnceLock;
+
+use skillrl::diffusion::{Bound, Denoiser, DenoiserConfig, X0Predictor};
 use skillrl::nn::{self, Module, Tensor};
 use skillrl::rng;
 
@@ -140,13 +142,13 @@ fn inference_off_autodiff_matches_the_training_forward() {
     assert!(max_abs_diff(cond, uncond) > 1e-3, "the condition does not reach the host pass");
 }
 
-/// One `HostNet` kept across bindings (as a prior keeps it between decisions) predicts exactly
+/// One host cache kept across bindings (as a prior keeps it between decisions) predicts exactly
 /// what a fresh binding does: for two sets of states, at steps seen first and seen again, with
 /// and without the condition. A cache that served the wrong step's time terms would differ.
 #[test]
 fn a_kept_host_net_predicts_what_a_fresh_binding_does() {
     let net = net(7).valid();
-    let host = HostNet::new(&net);
+    let host = OnceLock::new();
     let z_t = randn(8, [2 * 10, Z]).without_autodiff();
     for (seed, t) in [(9, 30), (10, 5), (11, 30), (12, 5), (13, 77)] {
         let states = randn(seed, [2, S]).without_autodiff();

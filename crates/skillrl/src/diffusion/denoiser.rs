@@ -29,7 +29,7 @@
 
 use std::collections::HashMap;
 use std::fmt;
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 
 use serde::{Deserialize, Serialize};
 
@@ -344,11 +344,11 @@ impl<'a> Bound<'a> {
         Self::bind(net, cond, host)
     }
 
-    /// [`Bound::new`] with the host pass's frozen parts from `host` (made by [`HostNet::new`] of
-    /// the same `net`), which then serve every binding, on flex without autodiff; elsewhere
-    /// `host` is not read.
-    pub fn with_host(net: &'a Denoiser, cond: Tensor<2>, host: &'a HostNet) -> Self {
-        let host = nn::flex::runs_on_flex_without_autodiff(&cond.device()).then_some(HostRef::Shared(host));
+    /// [`Bound::new`] with the host pass's frozen parts kept in `host`, which then serve every
+    /// binding of the same `net`: made from `net` by the first binding on flex without autodiff,
+    /// and neither made nor read elsewhere.
+    pub fn with_host(net: &'a Denoiser, cond: Tensor<2>, host: &'a OnceLock<HostNet>) -> Self {
+        let host = nn::flex::runs_on_flex_without_autodiff(&cond.device()).then(|| HostRef::Shared(host.get_or_init(|| HostNet::new(net))));
         Self::bind(net, cond, host)
     }
 

@@ -67,11 +67,7 @@ impl LatentPrior {
         let rows = n / rngs.len() * samples;
         let z = net.z_dim();
         let noise: Vec<Tensor<2>> = rngs.iter_mut().map(|r| nn::standard_normal(r, [rows, z], &cond.device())).collect();
-        let bound = if nn::flex::runs_on_flex_without_autodiff(&cond.device()) {
-            Bound::with_host(&net, cond, self.host.get_or_init(|| HostNet::new(&net)))
-        } else {
-            Bound::new(&net, cond)
-        };
+        let bound = Bound::with_host(&net, cond, &self.host);
         let latents = sampler::sample_grouped(&bound, &self.schedule, sampler, Tensor::cat(noise, 0), rngs);
         Ok(latents.to_device(&device))
     }

@@ -312,13 +312,13 @@ struct EvalArgs {
     /// `ldcp`, `oposm`, `vq-cem`, `vq-search`, `ldcq`, `bcq-h`).
     #[arg(long, value_delimiter = ',', default_value = "expert")]
     policy: Vec<String>,
-    /// Diffusion sampler of LDGC/LDCP: ddpm, ddim or dpm (DPM-Solver++(2M)) [default: the run's].
+    /// Diffusion sampler of LDCQ, LDGC and LDCP: ddpm, ddim or dpm (DPM-Solver++(2M)) [default: the run's].
     #[arg(long, value_parser = parse_sampler)]
     sampler: Option<SamplerKind>,
     /// Sampler steps (DDIM/DPM; DDPM always takes the schedule's T) [default: the run's].
     #[arg(long)]
     steps: Option<usize>,
-    /// Latents drawn per decision (LDCP) [default: the run's].
+    /// Latents drawn per decision (LDCQ, BCQ-H, LDCP) [default: the run's].
     #[arg(long)]
     samples: Option<usize>,
     /// Classifier-free guidance weight w, thesis form f(∅) + w·(f(s) − f(∅)) [default: the run's].

@@ -134,7 +134,8 @@ impl SamplerConfig {
             (SamplerKind::Ddpm, Some(m)) if m != t_max => {
                 return Err(Error::config(
                     format!("sampler `steps` = {m} with `kind` = \"ddpm\", which always takes all T = {t_max} steps"),
-                    "leave `steps` unset for DDPM, or use `kind` = \"ddim\" or \"dpmpp-2m\" for fewer steps",
+                    // Unsetting does not help where a preset below the file sets `steps`.
+                    format!("set `steps` = {t_max} (or leave it unset) for DDPM, or use `kind` = \"ddim\" or \"dpmpp-2m\" for fewer steps"),
                 ));
             }
             _ => {}

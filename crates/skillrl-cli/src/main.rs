@@ -379,6 +379,8 @@ fn parse_profile(s: &str) -> Result<Profile, String> {
 
 fn main() -> ExitCode {
     restore_sigpipe();
+    // A speed setting only: where the allocator does not take it, nothing else changes.
+    let _ = skillrl::malloc::keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

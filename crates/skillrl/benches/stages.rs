@@ -253,6 +253,8 @@ fn args() -> Args {
 }
 
 fn main() {
+    // As the CLI does, so that the stages are timed the way `skillrl` runs them.
+    let _ = skillrl::malloc::keep_freed_memory();
     let args = args();
     for name in &args.stages {
         let mut stage = build(name);

@@ -12,6 +12,7 @@ pub mod eval;
 pub mod experiment;
 pub mod figures;
 pub mod fsio;
+pub mod malloc;
 pub mod nn;
 pub mod pipeline;
 pub mod plan;

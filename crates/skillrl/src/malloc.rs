@@ -13,6 +13,7 @@
 //! threshold made the step slower (1171–1236 ms against 950–1123, through `GLIBC_TUNABLES`).
 
 /// Largest request served from the heap rather than by its own `mmap`.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
 const MMAP_THRESHOLD: i32 = 1 << 30;
 
 /// Makes glibc keep freed memory for the next allocation (see the module docs). Call it first

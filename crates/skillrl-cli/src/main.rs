@@ -875,8 +875,12 @@ fn print_report(r: &EvalReport, json: bool, took: Duration) -> Result<()> {
         value["wall_seconds"] = serde_json::json!(took.as_secs_f64());
         println!("{value}");
     } else {
+        // The authors' maze2d rule, beside D4RL's, so that runs compare with the thesis' numbers.
+        let arrival = r
+            .arrival_normalized_mean
+            .map_or(String::new(), |a| format!("  arrival-credited {a:>6.1}"));
         println!(
-            "{:<20} {:<8} {} episodes  normalized {:>6.1} ± {:<5.1}  return {:>6.1} ± {:<5.1}  success {:>5.1}%  ({:.2} s)",
+            "{:<20} {:<8} {} episodes  normalized {:>6.1} ± {:<5.1}  return {:>6.1} ± {:<5.1}  success {:>5.1}%{arrival}  ({:.2} s)",
             r.task,
             r.policy,
             r.episodes,

@@ -72,6 +72,9 @@ pub struct EvalReport {
     pub success_rate: f64,
     /// Mean steps to the goal over successful episodes (None if none succeeded).
     pub time_to_goal_mean: Option<f64>,
+    /// The normalized score as the authors' maze2d evaluation counts it, staying at the goal
+    /// credited from the first arrival on ([`Task::arrival_normalized`]; None on dense tasks).
+    pub arrival_normalized_mean: Option<f64>,
     /// Physics profile.
     pub physics: &'static str,
     /// Per-episode outcomes, in episode order.
@@ -154,6 +157,8 @@ fn report(task: &Task, policy: &str, opts: &EvalOptions, per_episode: Vec<Episod
     let returns = Summary::of(&per_episode.iter().map(|e| e.ret).collect::<Vec<_>>());
     let normalized = Summary::of(&per_episode.iter().map(|e| e.normalized).collect::<Vec<_>>());
     let hits: Vec<f64> = per_episode.iter().filter_map(|e| e.time_to_goal.map(|t| t as f64)).collect();
+    let success_rate = hits.len() as f64 / per_episode.len() as f64;
+    let time_to_goal_mean = (!hits.is_empty()).then(|| hits.iter().sum::<f64>() / hits.len() as f64);
     EvalReport {
         task: task.id.clone(),
         policy: policy.to_string(),
@@ -163,8 +168,9 @@ fn report(task: &Task, policy: &str, opts: &EvalOptions, per_episode: Vec<Episod
         return_stderr: returns.stderr,
         normalized_mean: normalized.mean,
         normalized_stderr: normalized.stderr,
-        success_rate: hits.len() as f64 / per_episode.len() as f64,
-        time_to_goal_mean: (!hits.is_empty()).then(|| hits.iter().sum::<f64>() / hits.len() as f64),
+        success_rate,
+        time_to_goal_mean,
+        arrival_normalized_mean: task.arrival_normalized(success_rate, time_to_goal_mean),
         physics: opts.profile.name(),
         per_episode,
     }

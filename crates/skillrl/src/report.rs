@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+use crate::env::Task;
 use crate::env::score::Summary;
 use crate::error::{Error, Result};
 use crate::experiment::{EvalRecord, read_eval};
@@ -132,6 +133,18 @@ impl Group {
         Summary::of(&self.runs.iter().map(|r| r.eval.normalized_mean).collect::<Vec<_>>())
     }
 
+    /// Mean and standard error over seeds of each seed's score under the authors' maze2d rule
+    /// ([`Task::arrival_normalized`]); `None` for a task without one.
+    pub fn arrival_score(&self) -> Option<Summary> {
+        let task = Task::from_id(&self.task).ok()?;
+        let scores: Option<Vec<f64>> = self
+            .runs
+            .iter()
+            .map(|r| task.arrival_normalized(r.eval.success_rate, r.eval.time_to_goal_mean))
+            .collect();
+        Some(Summary::of(&scores?))
+    }
+
     /// Mean success rate over seeds.
     pub fn success(&self) -> f64 {
         self.runs.iter().map(|r| r.eval.success_rate).sum::<f64>() / self.runs.len() as f64
@@ -199,8 +212,10 @@ impl Report {
     /// The results table as markdown.
     pub fn markdown(&self) -> String {
         let mut s = String::new();
-        s.push_str("| task | algorithm | config | seeds | normalized score | success | published | wall time per run |\n");
-        s.push_str("|---|---|---|---|---|---|---|---|\n");
+        s.push_str(
+            "| task | algorithm | config | seeds | normalized score | success | arrival-credited | published | wall time per run |\n",
+        );
+        s.push_str("|---|---|---|---|---|---|---|---|---|\n");
         for g in &self.groups {
             let score = g.score();
             let scored = if score.n > 1 {
@@ -212,9 +227,12 @@ impl Report {
             };
             let seeds: Vec<String> = g.runs.iter().map(|r| r.eval.train_seed.to_string()).collect();
             let published = reference(&g.task, g.algo).map_or("–".to_string(), |r| format_score(r.mean, r.stderr));
+            let arrival = g
+                .arrival_score()
+                .map_or("–".to_string(), |a| format_score(a.mean, (a.n > 1).then_some(a.stderr)));
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {scored} | {:.0}% | {published} | {} |",
+                "| {} | {} | {} | {} | {scored} | {:.0}% | {arrival} | {published} | {} |",
                 g.task,
                 g.algo.name(),
                 g.config,
@@ -229,7 +247,9 @@ impl Report {
             let _ = writeln!(
                 s,
                 "\nD4RL normalized score ×100, {n} evaluation episodes per seed; ± is the standard error over seeds \
-                 (over episodes where a row has one seed). Published: {}.",
+                 (over episodes where a row has one seed). Arrival-credited: the same score as the authors' maze2d \
+                 evaluation counts it, each episode credited with every step from its first arrival at the goal on \
+                 (as if it stayed there), the rule behind the thesis' maze2d numbers; ± over seeds. Published: {}.",
                 [THESIS, D4RL].join("; ")
             );
         }

@@ -7,6 +7,7 @@ use std::time::SystemTime;
 
 mod common;
 
+use skillrl::env::Task;
 use skillrl::experiment::{ConfigSource, Event, Experiment, read_eval};
 use skillrl::pipeline::{Algo, RunConfig, UserConfig, read_timings};
 use skillrl::report::Report;
@@ -130,6 +131,13 @@ fn run_generates_the_dataset_trains_every_stage_evaluates_then_skips_it_all() {
     assert_eq!(report.unfinished.len(), 1);
     let table = report.markdown();
     assert!(table.contains("| maze2d-umaze-v1 | ldcq | ldcq | 0 |"), "{table}");
+    // The arrival-credited cell follows the success cell (one seed: no ± over seeds).
+    let eval = &report.groups[0].runs[0].eval;
+    let arrival = Task::from_id(&eval.task)
+        .unwrap()
+        .arrival_normalized(eval.success_rate, eval.time_to_goal_mean)
+        .unwrap();
+    assert!(table.contains(&format!("% | {arrival:.1} | ")), "{table}");
     assert!(table.contains("Not counted") && table.contains("eval.json"), "{table}");
 }
 

@@ -36,6 +36,15 @@ fn expert_reaches_the_goal_in_every_episode_on_large() {
             report.return_mean
         );
         assert!((ttg - 248.42).abs() < 15.0, "{ttg}");
+        // The authors' rule, episode by episode: 800 − t + 1 for a first arrival at step t.
+        let credited: f64 = report
+            .per_episode
+            .iter()
+            .map(|e| task.normalized(e.time_to_goal.map_or(0.0, |t| (801 - t) as f64)))
+            .sum::<f64>()
+            / report.per_episode.len() as f64;
+        let arrival = report.arrival_normalized_mean.unwrap();
+        assert!((arrival - credited).abs() < 1e-9, "{arrival} against {credited}");
     }
 }
 

@@ -99,8 +99,41 @@ impl Task {
         100.0 * (episode_return - self.ref_min) / (self.ref_max - self.ref_min)
     }
 
+    /// The normalized score as the authors' maze2d evaluation counts it (reference-spec.md §6.3),
+    /// the rule behind the thesis' maze2d numbers: an episode that first reaches the goal at step
+    /// t (1-based) earns `max_episode_steps − t + 1`, the return it would have had by staying
+    /// there, and one that never does earns 0; the mean of those, normalized as D4RL's score.
+    /// Computed from the success rate and the successful episodes' mean arrival step, which
+    /// determine that mean exactly. `None` on dense-reward tasks, where arrival is no score.
+    pub fn arrival_normalized(&self, success_rate: f64, time_to_goal_mean: Option<f64>) -> Option<f64> {
+        let steps = self.max_episode_steps as f64;
+        let credited = time_to_goal_mean.map_or(0.0, |t| success_rate * (steps + 1.0 - t));
+        (self.reward == RewardKind::Sparse).then(|| self.normalized(credited))
+    }
+
     /// A fresh environment for this task.
     pub fn make_env(&self, profile: Profile) -> Maze2d {
         Maze2d::new(self.maze.layout(), self.reward, profile)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Task;
+
+    /// Worked by hand for maze2d-large-v1 (800 steps, ref_min 6.7, ref_max 273.99).
+    #[test]
+    fn arrival_score_credits_the_steps_after_the_first_arrival() {
+        let large = Task::from_id("maze2d-large-v1").unwrap();
+        // Half the episodes arrive, at step 201 on average: (0.5 · 600 − 6.7) / 267.29.
+        let half = large.arrival_normalized(0.5, Some(201.0)).unwrap();
+        assert!((half - 100.0 * 293.3 / 267.29).abs() < 1e-9, "{half}");
+        // Arriving on the first step earns every step; never arriving earns 0.
+        assert!((large.arrival_normalized(1.0, Some(1.0)).unwrap() - large.normalized(800.0)).abs() < 1e-9);
+        assert!((large.arrival_normalized(0.0, None).unwrap() - large.normalized(0.0)).abs() < 1e-12);
+        assert_eq!(
+            Task::from_id("maze2d-large-dense-v1").unwrap().arrival_normalized(1.0, Some(5.0)),
+            None
+        );
     }
 }

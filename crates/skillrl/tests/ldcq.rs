@@ -9,7 +9,7 @@ use std::path::Path;
 use skillrl::data::{Chunks, Dataset, DatasetParts, Matrix};
 use skillrl::diffusion::sampler::{SamplerConfig, SamplerKind};
 use skillrl::diffusion::schedule::{AlphaBarMode, Schedule, ScheduleConfig};
-use skillrl::diffusion::train::{PriorStageConfig, train_prior};
+use skillrl::diffusion::train::{LatentTarget, PriorStageConfig, train_prior};
 use skillrl::diffusion::{DenoiserConfig, LatentPrior};
 use skillrl::nn::{self, Module, named_params};
 use skillrl::policy::{LdcqPolicy, Policy, Proposal, SkillPolicyConfig};
@@ -304,25 +304,31 @@ fn learner_params(l: &QLearner) -> Vec<Params> {
         .collect()
 }
 
-/// 6 steps, stop, resume to 10 equals 10 in one go (nets, targets, priorities, metrics); then a
-/// diverging resume stops with a diagnosis and leaves the checkpoint of step 10 as it was.
+/// With sampled latents, 6 steps, stop, resume to 10 equals 10 in one go (nets, targets,
+/// priorities, metrics) and differs from 10 steps on the posterior means; then a diverging resume
+/// stops with a diagnosis and leaves the checkpoint of step 10 as it was.
 #[test]
 fn q_stage_resumes_exactly_and_stops_on_divergence() {
+    // Sampled latents: the transitions' own random draws must resume exactly too.
+    let sampled = |steps| QStageConfig {
+        latents: LatentTarget::Sample,
+        ..q_stage(steps)
+    };
     let data = rewarded_dataset(4);
     let vae = tiny_vae();
     let support_dir = tempfile::tempdir().unwrap();
-    let mut support = support_for(&data, &vae, &q_stage(10), support_dir.path());
+    let mut support = support_for(&data, &vae, &sampled(10), support_dir.path());
     let (once, twice) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let (a, state) = train_q(&data, &vae, &mut support, &q_stage(10), once.path(), &mut |_| {}).unwrap();
+    let (a, state) = train_q(&data, &vae, &mut support, &sampled(10), once.path(), &mut |_| {}).unwrap();
     assert_eq!(state.step, 10);
     let mut seen = Vec::new();
-    train_q(&data, &vae, &mut support, &q_stage(6), twice.path(), &mut |p| seen.push(p.step)).unwrap();
-    let (b, _) = train_q(&data, &vae, &mut support, &q_stage(10), twice.path(), &mut |p| seen.push(p.step)).unwrap();
+    train_q(&data, &vae, &mut support, &sampled(6), twice.path(), &mut |p| seen.push(p.step)).unwrap();
+    let (b, _) = train_q(&data, &vae, &mut support, &sampled(10), twice.path(), &mut |p| seen.push(p.step)).unwrap();
     assert_eq!(seen, (1..=10).collect::<Vec<_>>());
     assert_eq!(learner_params(&a), learner_params(&b), "weights after resume");
     assert_eq!(b.updates(), 10);
     let replay = |d: &Path| {
-        let r = Replay::load(&q_stage(10).learner.replay, checkpoint_dir(d, 10).join(REPLAY_FILE)).unwrap();
+        let r = Replay::load(&sampled(10).learner.replay, checkpoint_dir(d, 10).join(REPLAY_FILE)).unwrap();
         (0..r.len()).map(|i| r.priority(i)).collect::<Vec<_>>()
     };
     assert_eq!(replay(once.path()), replay(twice.path()), "priorities after resume");
@@ -332,8 +338,11 @@ fn q_stage_resumes_exactly_and_stops_on_divergence() {
     // Only the latest checkpoint is kept.
     assert!(checkpoint_dir(twice.path(), 10).is_dir() && !checkpoint_dir(twice.path(), 8).exists());
     println!("metrics at step 10: {}", metrics(once.path())[4]);
+    let means = tempfile::tempdir().unwrap();
+    let (c, _) = train_q(&data, &vae, &mut support, &q_stage(10), means.path(), &mut |_| {}).unwrap();
+    assert_ne!(learner_params(&a), learner_params(&c), "sampled latents trained as the means");
 
-    let mut wild = q_stage(40);
+    let mut wild = sampled(40);
     wild.learner.optim.lr = 1e30;
     let err = train_q(&data, &vae, &mut support, &wild, twice.path(), &mut |_| {}).unwrap_err();
     let Error::Training { what, fix } = &err else {

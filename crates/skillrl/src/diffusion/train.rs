@@ -11,6 +11,7 @@
 use std::path::Path;
 
 use rand::RngExt;
+use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::schedule::{Schedule, ScheduleConfig};
@@ -23,7 +24,8 @@ use crate::skill::SkillVae;
 use crate::skill::train::VaeObjective;
 use crate::train::{self, Losses, Objective, Progress, TrainConfig, TrainState};
 
-/// Which latent of q_φ(z | τ) the prior learns.
+/// Which latent of q_φ(z | τ) a stage trains on: the prior its targets, the Q stage its
+/// transitions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LatentTarget {
@@ -215,7 +217,20 @@ impl LatentPairs {
         }
     }
 
-    fn rows(data: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
+    /// The latents of pairs `idx`, `[idx.len(), Z]` row-major: their posterior means, or one
+    /// draw mean + std·ε each from `rng`, ε drawn in row-major order.
+    pub fn latents(&self, idx: &[usize], target: LatentTarget, rng: &mut Rng) -> Vec<f32> {
+        let mut latents = LatentPairs::rows(&self.means, self.z_dim, idx);
+        if target == LatentTarget::Sample {
+            for (v, std) in latents.iter_mut().zip(LatentPairs::rows(&self.stds, self.z_dim, idx)) {
+                *v += std * Distribution::<f32>::sample(&StandardNormal, rng);
+            }
+        }
+        latents
+    }
+
+    /// Rows `idx` of a row-major `[N, width]` table.
+    pub(crate) fn rows(data: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
         idx.iter().flat_map(|&i| &data[i * width..(i + 1) * width]).copied().collect()
     }
 }
@@ -245,14 +260,7 @@ impl Objective for PriorObjective<'_> {
 
     fn loss(&self, model: &Denoiser, batch: &[usize], rng: &mut Rng) -> Losses {
         let (p, b, z) = (self.pairs, batch.len(), self.pairs.z_dim);
-        let mean = nn::tensor_from(&LatentPairs::rows(&p.means, z, batch), [b, z], &self.device);
-        let z0 = match self.cfg.latents {
-            LatentTarget::Mean => mean,
-            LatentTarget::Sample => {
-                let std = nn::tensor_from(&LatentPairs::rows(&p.stds, z, batch), [b, z], &self.device);
-                mean + std * nn::standard_normal(rng, [b, z], &self.device)
-            }
-        };
+        let z0 = nn::tensor_from(&p.latents(batch, self.cfg.latents, rng), [b, z], &self.device);
         let steps = self.schedule.steps();
         let t: Vec<usize> = (0..b).map(|_| rng.random_range(1..=steps)).collect();
         let keep: Vec<f32> = (0..b)
@@ -298,4 +306,52 @@ pub fn train_prior(
     let model = cfg.init(vae.z_dim(), dataset.obs_dim(), rng::derive(cfg.train.seed, tag::INIT), &device)?;
     let objective = PriorObjective::new(&pairs, cfg, device)?;
     train::train(&objective, model, &train_idx, &val_idx, &cfg.train, dir, progress)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two pairs with known posteriors (one of them a point mass in one dimension).
+    fn pairs() -> LatentPairs {
+        LatentPairs {
+            conditions: vec![0.0; 2],
+            means: vec![1.0, -2.0, 0.5, 3.0],
+            stds: vec![0.1, 2.0, 0.0, 1.0],
+            cond_dim: 1,
+            z_dim: 2,
+        }
+    }
+
+    #[test]
+    fn mean_latents_are_the_posterior_means_in_batch_order() {
+        let latents = pairs().latents(&[1, 0, 1], LatentTarget::Mean, &mut rng::seeded(0));
+        assert_eq!(latents, [0.5, 3.0, 1.0, -2.0, 0.5, 3.0]);
+    }
+
+    /// Sampled latents have the posteriors' moments (within 5 standard errors over 20 000
+    /// draws), and a stream gives the same draws again (what exact resume needs).
+    #[test]
+    fn sampled_latents_have_the_posterior_moments_and_are_reproducible() {
+        let n = 20_000;
+        let mut rng = rng::seeded(5);
+        let draws: Vec<Vec<f32>> = (0..n).map(|_| pairs().latents(&[1, 0], LatentTarget::Sample, &mut rng)).collect();
+        let expected = [(0.5, 0.0), (3.0, 1.0), (1.0, 0.1), (-2.0, 2.0)];
+        for (k, (mean, std)) in expected.into_iter().enumerate() {
+            let v: Vec<f64> = draws.iter().map(|d| f64::from(d[k])).collect();
+            let m = v.iter().sum::<f64>() / n as f64;
+            let s = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt();
+            assert!(
+                (m - mean).abs() <= 5.0 * std / (n as f64).sqrt() + 1e-6,
+                "dim {k}: mean {m}, want {mean}"
+            );
+            assert!(
+                (s - std).abs() <= 5.0 * std / (2.0 * n as f64).sqrt() + 1e-6,
+                "dim {k}: std {s}, want {std}"
+            );
+        }
+        let again = |seed| pairs().latents(&[0, 1], LatentTarget::Sample, &mut rng::stream(seed, 9));
+        assert_eq!(again(1), again(1));
+        assert_ne!(again(1), again(2));
+    }
 }

@@ -7,7 +7,8 @@
 //! 1. [`build_support`]: n latents per outcome state s_{t+H} from the diffusion prior (LDCQ) or
 //!    the VAE's Gaussian prior (BCQ-H), on disk ([`SupportSet`]).
 //! 2. [`train_q`]: every chunk becomes a transition (s_t, z, R, γ^H, done, s_{t+H}) with z the
-//!    VAE posterior's mean (as the reference; §9 item 9) and R the γ-discounted in-chunk reward.
+//!    VAE posterior's mean (as the reference; §9 item 9) or, with `latents = "sample"`, a fresh
+//!    draw from the posterior at every update (as Alg. 3), and R the γ-discounted in-chunk reward.
 //!    Each step samples a batch by priority, gathers the support sets of its chunks, updates
 //!    both Q-nets and writes the TD errors back as priorities.
 //!
@@ -24,7 +25,8 @@
 //! replay priorities go into a fresh directory `checkpoint-<step>`; then `state.json` is replaced
 //! atomically to name that step, and older checkpoint directories are removed. A crash at any
 //! point leaves `state.json` naming a complete checkpoint. Batch draws come from stream `step`
-//! of the replay seed, and the chunks, their latents and the support sets are deterministic, so
+//! of the replay seed (sampled latents from stream `step` of their own seed), and the chunks, their
+//! posteriors and the support sets are deterministic, so
 //! training N steps, stopping, and resuming to N + M gives the same weights, bit for bit, as
 //! N + M steps in one go. A loss, Q-value or gradient that is not finite stops the stage with the
 //! step and the values, before anything is written: the last checkpoint stays as it was.
@@ -38,11 +40,11 @@ use super::learner::{QBatch, QLearner, QLearnerConfig};
 use super::replay::Replay;
 use super::support::{SupportConfig, SupportProgress, SupportSet, SupportSource};
 use crate::data::{ChunkSpec, Chunks, Dataset};
-use crate::diffusion::train::LatentPairs;
+use crate::diffusion::train::{LatentPairs, LatentTarget};
 use crate::error::{Error, Result};
 use crate::fsio;
 use crate::nn::{self, Device, Module};
-use crate::rng::{self, tag};
+use crate::rng::{self, Rng, tag};
 use crate::run::MetricsLog;
 use crate::skill::SkillVae;
 use crate::train::{self, Progress, TrainState, files};
@@ -80,6 +82,10 @@ pub struct QStageConfig {
     pub stride: usize,
     /// Which chunks are terminal.
     pub terminal: TerminalRule,
+    /// The latent z of each transition (s_t, z): the posterior mean (the reference's PER path),
+    /// or a fresh draw z ~ q_φ(z | τ) at every update (the thesis' Algorithm 3), which shows the
+    /// Q-nets the spread of latents around each mean rather than the means alone.
+    pub latents: LatentTarget,
     /// Steps between checkpoints (the last step always writes one). Reference: 3000 (maze).
     pub checkpoint_every: u64,
     /// Steps between metrics rows.
@@ -98,6 +104,7 @@ impl Default for QStageConfig {
             gamma: 0.995,
             stride: 1,
             terminal: TerminalRule::Dataset,
+            latents: LatentTarget::Mean,
             checkpoint_every: 3000,
             log_every: 50,
             seed: 0,
@@ -219,21 +226,22 @@ pub fn trained_learner(cfg: &QStageConfig, dir: &Path, device: &Device) -> Resul
 /// The transitions of the Q stage, gathered into batches.
 struct Transitions<'a> {
     chunks: Chunks<'a>,
-    /// s_t `[N, S]` and the posterior means z `[N, Z]`.
+    /// s_t `[N, S]` and the posteriors of z `[N, Z]`.
     pairs: LatentPairs,
+    latents: LatentTarget,
     dones: Vec<bool>,
     discount: f32,
 }
 
 impl Transitions<'_> {
-    fn batch(&self, idx: &[usize], support: &mut SupportSet, out: &mut QBatch) -> Result<()> {
+    /// Transitions `idx` into `out`; `rng` draws the latents where they are sampled.
+    fn batch(&self, idx: &[usize], support: &mut SupportSet, rng: &mut Rng, out: &mut QBatch) -> Result<()> {
         let (s, z) = (self.chunks.obs_dim(), self.pairs.z_dim);
-        let rows = |data: &[f32], w: usize| -> Vec<f32> { idx.iter().flat_map(|&i| &data[i * w..(i + 1) * w]).copied().collect() };
         out.state_dim = s;
         out.z_dim = z;
         out.n_support = support.samples();
-        out.states = rows(&self.pairs.conditions, s);
-        out.latents = rows(&self.pairs.means, z);
+        out.states = LatentPairs::rows(&self.pairs.conditions, s, idx);
+        out.latents = self.pairs.latents(idx, self.latents, rng);
         out.rewards = idx.iter().map(|&i| self.chunks.reward(i)).collect();
         out.discounts = vec![self.discount; idx.len()];
         out.dones = idx.iter().map(|&i| self.dones[i]).collect();
@@ -317,11 +325,13 @@ pub fn train_q(
                 TerminalRule::MazeReward => chunks.done(i) || chunks.step_rewards(i).iter().any(|&r| r != 0.0),
             })
             .collect(),
+        latents: cfg.latents,
         discount: chunks.discount() as f32,
         chunks,
     };
     let mut metrics = MetricsLog::open(&dir.join(files::METRICS), state.step)?;
     let sample_seed = rng::derive(cfg.seed, tag::SHUFFLE);
+    let latent_seed = rng::derive(cfg.seed, tag::NOISE);
     let started = Instant::now();
     let start_step = state.step;
     // The step of the checkpoint `state.json` names (0: none yet).
@@ -331,7 +341,7 @@ pub fn train_q(
     while state.step < cfg.steps {
         let step = state.step;
         let (idx, weights) = replay.sample(cfg.batch_size, step, &mut rng::stream(sample_seed, step));
-        transitions.batch(&idx, support, &mut batch)?;
+        transitions.batch(&idx, support, &mut rng::stream(latent_seed, step), &mut batch)?;
         let update = learner
             .update(&batch, &weights)
             .and_then(|u| replay.update(&idx, &u.td0, &u.td1).map(|()| u))

@@ -332,7 +332,8 @@ fn study_overopt_then_again_from_the_cache() {
 
     let again = ok(d, &study);
     assert_eq!(again.matches("done before").count(), 3, "{again}");
-    assert_eq!(again.matches(", cached)").count(), 6, "{again}");
+    // Five cells: k = 1 has one plan, so its long cell is never run.
+    assert_eq!(again.matches(", cached)").count(), 5, "{again}");
 
     let err = fails(d, &[&study[..10], &["--short", "100"]].concat());
     assert!(

@@ -88,6 +88,13 @@ impl Model {
         }
     }
 
+    /// Whether the model has a single plan: VQ with one code snaps every CEM sample to the same
+    /// code sequence, so no budget changes what it executes (its 1000×10 cell on maze2d-large
+    /// matched its 100×10 cell episode for episode) and the study evaluates it once.
+    pub fn has_one_plan(self) -> bool {
+        self == Model::Vq { codes: 1 }
+    }
+
     /// The model's planner in a run's config.
     fn cem_mut(self, cfg: &mut RunConfig) -> &mut CemConfig {
         match self {
@@ -263,8 +270,8 @@ impl OveroptStudy {
         exp
     }
 
-    /// Trains (or reuses) every model, evaluates each under the short budget, then each under the
-    /// long one, writing the table after every cell; cells already in a run directory, made with
+    /// Trains (or reuses) every model, evaluates each under the short budget, then each with more
+    /// than one plan under the long one, writing the table after every cell; cells already in a run directory, made with
     /// the same config and evaluation options, are read instead of evaluated.
     pub fn run(&self, events: &mut dyn FnMut(Event)) -> Result<OveroptTable> {
         self.validate()?;
@@ -295,7 +302,11 @@ impl OveroptStudy {
             runs.push((exp, trained));
         }
         for (i, (exp, trained)) in runs.iter().enumerate() {
-            table.rows[i].long = Some(self.cell(exp, trained, table.rows[i].model, self.long, events)?);
+            let model = table.rows[i].model;
+            if model.has_one_plan() {
+                continue;
+            }
+            table.rows[i].long = Some(self.cell(exp, trained, model, self.long, events)?);
             table.write(&out)?;
         }
         Ok(table)
@@ -479,7 +490,11 @@ impl OveroptTable {
         s.push_str("|---|---|---|---|---|\n");
         for row in &self.rows {
             let [a, b] = cells(row.short.as_ref());
-            let [c, d] = cells(row.long.as_ref());
+            let [c, d] = if row.model.has_one_plan() {
+                ["as short (one plan)".to_string(), "as short".to_string()]
+            } else {
+                cells(row.long.as_ref())
+            };
             let _ = writeln!(s, "| {} | {a} | {b} | {c} | {d} |", row.model);
         }
         let _ = writeln!(
@@ -487,7 +502,8 @@ impl OveroptTable {
             "\n{}, config `{}`, training seed {}; {} evaluation episodes (seed {}) per cell. Score: D4RL \
              normalized ×100, mean ± standard error over episodes; success: episodes that reached the goal. \
              CEM P×I: population P, I iterations, every other planner value the run's ([oposm], [vq_cem]). \
-             –: not evaluated yet.",
+             –: not evaluated yet. One plan: with a single code every plan is the same, so the long budget \
+             cannot change the result and is not run.",
             study.task,
             study.config.label(),
             study.seed,

@@ -88,15 +88,16 @@ fn every_model_is_trained_once_and_evaluated_under_both_budgets_and_a_rerun_reus
     let (oposm, k1, k2) = (Model::Oposm, Model::Vq { codes: 1 }, Model::Vq { codes: 2 });
     let models: Vec<Model> = table.rows.iter().map(|r| r.model).collect();
     assert_eq!(models, [oposm, k1, k2]);
-    // Every short cell comes before the first long one.
+    // Every short cell comes before the first long one; k = 1, one plan, has no long cell.
     let expected: Vec<(Model, CemBudget, bool)> = [SHORT, LONG]
         .into_iter()
-        .flat_map(|b| models.iter().map(move |&m| (m, b, false)))
+        .flat_map(|b| models.iter().filter(move |m| b == SHORT || **m != k1).map(move |&m| (m, b, false)))
         .collect();
     assert_eq!(seen.cells, expected);
     assert_eq!(seen.reused, [(oposm, vec![]), (k1, vec![]), (k2, vec!["vq"])]);
+    assert!(table.rows[1].long.is_none() && k1.has_one_plan() && !k2.has_one_plan());
     for row in &table.rows {
-        for eval in [&row.short, &row.long] {
+        for eval in [&row.short, &row.long].into_iter().filter(|e| e.is_some() || row.model != k1) {
             let eval = eval.as_ref().unwrap();
             assert_eq!((eval.algo, eval.episodes), (row.model.algo(), 2));
             assert!(eval.normalized_mean.is_finite());
@@ -116,7 +117,7 @@ fn every_model_is_trained_once_and_evaluated_under_both_budgets_and_a_rerun_reus
     assert_eq!(config(&dirs[1]).vq.model.codes, 1);
     assert_eq!(config(&dirs[2]).vq.model.codes, 2);
     // Each cell keeps the planner it acted with: the budget over the run's other CEM values.
-    let cell: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dirs[1].join("eval-cem-6x2.json")).unwrap()).unwrap();
+    let cell: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dirs[2].join("eval-cem-6x2.json")).unwrap()).unwrap();
     assert_eq!(
         (&cell["config"]["vq_cem"]["population"], &cell["config"]["vq_cem"]["iterations"]),
         (&6.into(), &2.into())
@@ -133,6 +134,11 @@ fn every_model_is_trained_once_and_evaluated_under_both_budgets_and_a_rerun_reus
         assert_eq!(markdown.matches(&format!("\n| {model} | ")).count(), 1, "{markdown}");
     }
     assert!(!markdown.contains("| – |"), "{markdown}");
+    assert!(
+        markdown.contains("| VQ k=1 | ") && markdown.contains(" | as short (one plan) | as short |"),
+        "{markdown}"
+    );
+    assert!(!dirs[1].join("eval-cem-6x2.json").exists());
     let records: OveroptTable = serde_json::from_str(&std::fs::read_to_string(out.with_extension("json")).unwrap()).unwrap();
     assert_eq!(records, table);
 
@@ -140,13 +146,15 @@ fn every_model_is_trained_once_and_evaluated_under_both_budgets_and_a_rerun_reus
     let cells: Vec<PathBuf> = dirs
         .iter()
         .flat_map(|d| [d.join("eval-cem-4x1.json"), d.join("eval-cem-6x2.json")])
+        .filter(|c| c.is_file())
         .collect();
+    assert_eq!(cells.len(), 5);
     let weights = [dirs[0].join("vae/best.safetensors"), dirs[1].join("vq/best.safetensors")];
     let stamps: Vec<SystemTime> = cells.iter().chain(&weights).map(|p| modified(p)).collect();
     let (again, seen) = run(&study);
     assert!(!seen.worked, "a finished study reported work");
     assert!(seen.cells.iter().all(|&(_, _, cached)| cached), "{:?}", seen.cells);
-    assert_eq!(seen.cells.len(), 6);
+    assert_eq!(seen.cells.len(), 5);
     assert_eq!(again.rows, table.rows);
     let after: Vec<SystemTime> = cells.iter().chain(&weights).map(|p| modified(p)).collect();
     assert_eq!(stamps, after);
@@ -161,7 +169,7 @@ fn every_model_is_trained_once_and_evaluated_under_both_budgets_and_a_rerun_reus
         ..study.clone()
     });
     let evaluated: Vec<(Model, CemBudget)> = seen.cells.iter().filter(|c| !c.2).map(|&(m, b, _)| (m, b)).collect();
-    assert_eq!(evaluated, [(oposm, longer), (k1, longer), (k2, longer)]);
+    assert_eq!(evaluated, [(oposm, longer), (k2, longer)]);
     assert_eq!(
         third.rows.iter().map(|r| &r.short).collect::<Vec<_>>(),
         table.rows.iter().map(|r| &r.short).collect::<Vec<_>>()
@@ -313,7 +321,9 @@ fn the_table_has_a_row_per_model_and_a_score_and_success_column_per_budget() {
 
 maze2d-large-v1, config `cpu`, training seed 1; 4 evaluation episodes (seed 100) per cell. Score: D4RL \
 normalized ×100, mean ± standard error over episodes; success: episodes that reached the goal. CEM P×I: \
-population P, I iterations, every other planner value the run's ([oposm], [vq_cem]). –: not evaluated yet.
+population P, I iterations, every other planner value the run's ([oposm], [vq_cem]). –: not evaluated yet. \
+One plan: with a single code every plan is the same, so the long budget cannot change the result and is \
+not run.
 
 Thesis Table 3.2 (antmaze-large-diverse, success % of 50 episodes), CEM 100×10: k=1 0, k=4 66, k=8 74.3, \
 k=32 72, k=128 68, k=1024 68, OPOSM 70.2; CEM 10000×1000: k=4 48, k=8 64, k=32 58, k=128 36, k=1024 18, \

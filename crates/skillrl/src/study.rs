@@ -271,8 +271,9 @@ impl OveroptStudy {
     }
 
     /// Trains (or reuses) every model, evaluates each under the short budget, then each with more
-    /// than one plan under the long one, writing the table after every cell; cells already in a run directory, made with
-    /// the same config and evaluation options, are read instead of evaluated.
+    /// than one plan under the long one, writing the table after every cell; cells already in a
+    /// run directory, made with the same config and evaluation options, are read instead of
+    /// evaluated.
     pub fn run(&self, events: &mut dyn FnMut(Event)) -> Result<OveroptTable> {
         self.validate()?;
         let out = self.out_path();

@@ -25,10 +25,9 @@
 //! replay priorities go into a fresh directory `checkpoint-<step>`; then `state.json` is replaced
 //! atomically to name that step, and older checkpoint directories are removed. A crash at any
 //! point leaves `state.json` naming a complete checkpoint. Batch draws come from stream `step`
-//! of the replay seed (sampled latents from stream `step` of their own seed), and the chunks, their
-//! posteriors and the support sets are deterministic, so
-//! training N steps, stopping, and resuming to N + M gives the same weights, bit for bit, as
-//! N + M steps in one go. A loss, Q-value or gradient that is not finite stops the stage with the
+//! of the replay seed, sampled latents from stream `step` of their own seed, and the chunks,
+//! their posteriors and the support sets are deterministic, so training N steps, stopping, and
+//! resuming to N + M gives the same weights, bit for bit, as N + M steps in one go. A loss, Q-value or gradient that is not finite stops the stage with the
 //! step and the values, before anything is written: the last checkpoint stays as it was.
 
 use std::path::{Path, PathBuf};

@@ -599,8 +599,11 @@ fn run_experiment(args: RunArgs) -> Result<()> {
     }
     for o in &outcomes {
         let e = &o.eval;
+        let arrival = e
+            .arrival_normalized()
+            .map_or(String::new(), |a| format!("  arrival-credited {a:>6.1}"));
         println!(
-            "{:<20} {:<9} normalized {:>6.1} ± {:<5.1} success {:>3.0}%  ({} episodes, seed {})",
+            "{:<20} {:<9} normalized {:>6.1} ± {:<5.1} success {:>3.0}%{arrival}  ({} episodes, seed {})",
             e.task,
             e.algo.name(),
             e.normalized_mean,

@@ -208,6 +208,14 @@ pub struct EvalRecord {
 }
 
 impl EvalRecord {
+    /// The score as the authors' maze2d evaluation counts it ([`Task::arrival_normalized`]);
+    /// `None` for a task without one.
+    pub fn arrival_normalized(&self) -> Option<f64> {
+        Task::from_id(&self.task)
+            .ok()?
+            .arrival_normalized(self.success_rate, self.time_to_goal_mean)
+    }
+
     /// Whether the evaluation ran as `opts` asks: the same episodes, seed and physics (the batch
     /// does not change the result).
     pub fn made_with(&self, opts: &EvalOptions) -> bool {

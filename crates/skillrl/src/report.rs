@@ -6,7 +6,6 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::env::Task;
 use crate::env::score::Summary;
 use crate::error::{Error, Result};
 use crate::experiment::{EvalRecord, read_eval};
@@ -134,14 +133,9 @@ impl Group {
     }
 
     /// Mean and standard error over seeds of each seed's score under the authors' maze2d rule
-    /// ([`Task::arrival_normalized`]); `None` for a task without one.
+    /// ([`EvalRecord::arrival_normalized`]); `None` for a task without one.
     pub fn arrival_score(&self) -> Option<Summary> {
-        let task = Task::from_id(&self.task).ok()?;
-        let scores: Option<Vec<f64>> = self
-            .runs
-            .iter()
-            .map(|r| task.arrival_normalized(r.eval.success_rate, r.eval.time_to_goal_mean))
-            .collect();
+        let scores: Option<Vec<f64>> = self.runs.iter().map(|r| r.eval.arrival_normalized()).collect();
         Some(Summary::of(&scores?))
     }
 

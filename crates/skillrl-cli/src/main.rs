@@ -599,9 +599,7 @@ fn run_experiment(args: RunArgs) -> Result<()> {
     }
     for o in &outcomes {
         let e = &o.eval;
-        let arrival = e
-            .arrival_normalized()
-            .map_or(String::new(), |a| format!("  arrival-credited {a:>6.1}"));
+        let arrival = arrival_cell(e.arrival_normalized());
         println!(
             "{:<20} {:<9} normalized {:>6.1} ± {:<5.1} success {:>3.0}%{arrival}  ({} episodes, seed {})",
             e.task,
@@ -872,16 +870,19 @@ fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// The arrival-credited score for a result line (the authors' maze2d rule, beside D4RL's, so
+/// that runs compare with the thesis' numbers); empty where the task has none.
+fn arrival_cell(score: Option<f64>) -> String {
+    score.map_or(String::new(), |a| format!("  arrival-credited {a:>6.1}"))
+}
+
 fn print_report(r: &EvalReport, json: bool, took: Duration) -> Result<()> {
     if json {
         let mut value = serde_json::to_value(r)?;
         value["wall_seconds"] = serde_json::json!(took.as_secs_f64());
         println!("{value}");
     } else {
-        // The authors' maze2d rule, beside D4RL's, so that runs compare with the thesis' numbers.
-        let arrival = r
-            .arrival_normalized_mean
-            .map_or(String::new(), |a| format!("  arrival-credited {a:>6.1}"));
+        let arrival = arrival_cell(r.arrival_normalized_mean);
         println!(
             "{:<20} {:<8} {} episodes  normalized {:>6.1} ± {:<5.1}  return {:>6.1} ± {:<5.1}  success {:>5.1}%{arrival}  ({:.2} s)",
             r.task,

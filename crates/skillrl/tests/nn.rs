@@ -575,14 +575,22 @@ fn ema_matches_the_hand_computed_average() {
 
 /// The fused GELU(LN(x)·scale + shift) pass that inference on flex uses, against the composed
 /// burn ops on the autodiff device: with and without FiLM, one FiLM row for all or one per
-/// group, odd sizes, and a batch large enough to run on the pool.
+/// group, odd sizes, narrow rows swept many at a time (groups ending mid-sweep), and batches
+/// large enough to run on the pool (groups ending mid-task).
 #[test]
 fn fused_norm_gelu_equals_the_composed_ops() {
     use skillrl::nn::{LayerNormConfig, norm_gelu};
     let dev = device();
     let plain = dev.clone().without_autodiff();
     let randn = |seed: u64, shape: [usize; 3]| standard_normal(&mut skillrl::rng::seeded(seed), shape, &dev);
-    for (n, m, d, film_rows) in [(3, 5, 7, 3), (3, 5, 7, 1), (2, 700, 64, 2), (1, 1, 1, 1)] {
+    for (n, m, d, film_rows) in [
+        (3, 5, 7, 3),
+        (3, 5, 7, 1),
+        (4, 301, 8, 4),
+        (2, 700, 64, 2),
+        (5, 1700, 8, 5),
+        (1, 1, 1, 1),
+    ] {
         let mut norm = LayerNormConfig::new(d).init(&dev);
         norm.gamma = Param::from_tensor(randn(10, [1, 1, d]).reshape([d]));
         norm.beta = Some(Param::from_tensor(randn(11, [1, 1, d]).reshape([d])));

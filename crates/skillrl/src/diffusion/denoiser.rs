@@ -539,8 +539,7 @@ impl HostBody {
         let run = |i: usize, x: &[f32]| self.block(i, x, cond_row, cond, time);
         let level = |i: usize, linear: &FrozenLinear, x: &[f32]| {
             let mut y = self.linear(linear, x);
-            let d = linear.output();
-            y.chunks_mut(d).for_each(|row| self.level_norms[i].gelu_row(row, None));
+            self.level_norms[i].gelu_rows(&mut y, None);
             y
         };
 
@@ -578,13 +577,11 @@ impl HostBody {
         for (r, row) in h.chunks_mut(d).enumerate() {
             let k = cond_row(r);
             add(row, &c[k * d..(k + 1) * d]);
-            norm.gelu_row(row, Some([scale, shift]));
         }
+        norm.gelu_rows(&mut h, Some([scale, shift]));
         let mut y = self.linear(fc2, &h);
-        for (row, x) in y.chunks_mut(d).zip(x.chunks(d)) {
-            norm.gelu_row(row, None);
-            add(row, x);
-        }
+        norm.gelu_rows(&mut y, None);
+        add(&mut y, x);
         y
     }
 }

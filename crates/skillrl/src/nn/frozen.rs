@@ -7,11 +7,11 @@
 //! sweeps it once more, and a LayerNorm–GELU pair is several such sweeps. The denoiser runs
 //! thousands of latents per sampling step through widths of 8 to 128, where that cost is most of
 //! the time. A frozen copy instead runs the whole network over a tile of rows at a time: one gemm
-//! per layer, the elementwise work fused into one pass per row, the intermediates small enough to
+//! per layer, the elementwise work fused into one pass over the tile, the intermediates small enough to
 //! stay in cache. The copies are read once per sampling call, not per step.
 
 use super::dense::{Mat, matmul};
-use super::norm_gelu::norm_gelu_in_place;
+use super::norm_gelu::norm_gelu_rows_in_place;
 use super::{LayerNorm, Linear, to_vec};
 
 /// A [`Linear`]'s weight `[input, output]` (row-major) and bias, copied to the host.
@@ -84,9 +84,10 @@ impl FrozenNorm {
         FrozenNorm { gamma, beta }
     }
 
-    /// GELU(LN(row)·scale + shift) in place, `film` = (scale, shift); without it GELU(LN(row)).
-    /// The same arithmetic as [`super::norm_gelu`].
-    pub fn gelu_row(&self, row: &mut [f32], film: Option<[&[f32]; 2]>) {
-        norm_gelu_in_place(row, [&self.gamma, &self.beta], film);
+    /// GELU(LN(row)·scale + shift) of every row of `rows` (each as wide as the norm) in place,
+    /// `film` = (scale, shift) for all of them; without it GELU(LN(row)). The same arithmetic as
+    /// [`super::norm_gelu`].
+    pub fn gelu_rows(&self, rows: &mut [f32], film: Option<[&[f32]; 2]>) {
+        norm_gelu_rows_in_place(rows, self.gamma.len(), [&self.gamma, &self.beta], film);
     }
 }

@@ -6,9 +6,10 @@
 //!
 //! Composed, the block is four flex kernels (LayerNorm, a product and a sum that broadcast the
 //! FiLM terms, GELU), each allocating its output and sweeping it again; flex's GELU calls libm's
-//! `erff` per element, which profiles of DDIM sampling put at a quarter of the time. Here one pass
-//! per row computes the moments, normalises, applies both affine maps and a GELU whose erf is
-//! Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7, below f32's resolution near 1).
+//! `erff` per element, which profiles of DDIM sampling put at a quarter of the time. Here each row
+//! gets its moments, is normalised and gets both affine maps, and then a GELU whose erf is
+//! Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7, below f32's resolution near 1) sweeps a few KiB
+//! of rows at a time, while they are in L1.
 //!
 //! Sampling (decisions, support sets, figures) and the Q targets run off autodiff, so the fused
 //! pass has no backward: [`norm_gelu`] uses it only for tensors on flex without autodiff, and
@@ -121,65 +122,99 @@ pub fn forward(x: &[f32], d: usize, norm: [&[f32]; 2], film: Option<([&[f32]; 2]
         assert_eq!(rows % k, 0, "{rows} rows do not split into {k} FiLM groups");
         rows / k
     });
-    let mut out = vec![0.0f32; x.len()];
-    let row_pass = |r: usize, x: &[f32], y: &mut [f32]| {
-        let k = r / group;
-        let film = film.map(|([scale, shift], _)| [&scale[k * d..(k + 1) * d], &shift[k * d..(k + 1) * d]]);
-        y.copy_from_slice(x);
-        norm_gelu_in_place(y, norm, film);
+    let mut out = x.to_vec();
+    // Rows `first..` of the output, in place, cut where the FiLM row changes.
+    let rows_pass = |first: usize, y: &mut [f32]| {
+        let mut r = first;
+        for run in split_at_groups(y, d, first, group) {
+            let k = r / group;
+            r += run.len() / d;
+            let film = film.map(|([scale, shift], _)| [&scale[k * d..(k + 1) * d], &shift[k * d..(k + 1) * d]]);
+            norm_gelu_rows_in_place(run, d, norm, film);
+        }
     };
     if x.len() < PARALLEL_ELEMENTS {
-        for (r, (x, y)) in x.chunks(d).zip(out.chunks_mut(d)).enumerate() {
-            row_pass(r, x, y);
-        }
+        rows_pass(0, &mut out);
     } else {
         out.par_chunks_mut(ROWS_PER_TASK * d)
-            .zip(x.par_chunks(ROWS_PER_TASK * d))
             .enumerate()
-            .for_each(|(task, (y, x))| {
-                for (i, (x, y)) in x.chunks(d).zip(y.chunks_mut(d)).enumerate() {
-                    row_pass(task * ROWS_PER_TASK + i, x, y);
-                }
-            });
+            .for_each(|(task, y)| rows_pass(task * ROWS_PER_TASK, y));
     }
     out
 }
 
-/// GELU(LN(y)·scale + shift) of one row, in place; without `film`, GELU(LN(y)).
-pub(crate) fn norm_gelu_in_place(y: &mut [f32], norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+/// `y`'s `d`-wide rows, numbered from `first`, cut into runs that each stay within one group of
+/// `group` rows.
+fn split_at_groups(y: &mut [f32], d: usize, first: usize, group: usize) -> impl Iterator<Item = &mut [f32]> {
+    let mut rest = y;
+    let mut r = first;
+    std::iter::from_fn(move || {
+        if rest.is_empty() {
+            return None;
+        }
+        let rows = (group - r % group).min(rest.len() / d);
+        let (run, tail) = std::mem::take(&mut rest).split_at_mut(rows * d);
+        rest = tail;
+        r += rows;
+        Some(run)
+    })
+}
+
+/// Elements per sweep of [`norm_gelu_rows`]: its rows are normalised one by one, then GELU runs
+/// over all of them at once, so that narrow rows (the denoiser's 8 and 16) fill the vector lanes
+/// instead of each falling to a scalar remainder loop. 4 KiB, so that the GELU reads L1.
+const SWEEP: usize = 1024;
+
+/// GELU(LN(row)·scale + shift) of every `d`-wide row of `y`, in place, with one `film` =
+/// (scale, shift) for all of them; without `film`, GELU(LN(row)).
+pub(crate) fn norm_gelu_rows_in_place(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+    assert_eq!(y.len() % d, 0, "{} elements are not rows of {d}", y.len());
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F, which is all the function's target features ask for.
-            return unsafe { norm_gelu_avx512(y, norm, film) };
+            return unsafe { norm_gelu_avx512(y, d, norm, film) };
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: as above, for AVX2.
-            return unsafe { norm_gelu_avx2(y, norm, film) };
+            return unsafe { norm_gelu_avx2(y, d, norm, film) };
         }
     }
-    norm_gelu_row::<false>(y, norm, film);
+    norm_gelu_rows::<false>(y, d, norm, film);
 }
 
-/// [`norm_gelu_row`] compiled for AVX-512F (which brings FMA).
+/// [`norm_gelu_rows`] compiled for AVX-512F (which brings FMA).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn norm_gelu_avx512(y: &mut [f32], norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
-    norm_gelu_row::<true>(y, norm, film);
+unsafe fn norm_gelu_avx512(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+    norm_gelu_rows::<true>(y, d, norm, film);
 }
 
-/// [`norm_gelu_row`] compiled for AVX2: the builds target baseline x86-64 (SSE2), where the row
+/// [`norm_gelu_rows`] compiled for AVX2: the builds target baseline x86-64 (SSE2), where the
 /// loops vectorise only 4 wide.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn norm_gelu_avx2(y: &mut [f32], norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
-    norm_gelu_row::<true>(y, norm, film);
+unsafe fn norm_gelu_avx2(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+    norm_gelu_rows::<true>(y, d, norm, film);
 }
 
-/// The row pass, written so that every loop vectorises: sums over independent lanes, and a
+/// The pass, written so that every loop vectorises: sums over independent lanes, and a
 /// branch-free GELU whose erf and exp are polynomials rather than libm calls.
 #[inline(always)]
-fn norm_gelu_row<const FMA: bool>(y: &mut [f32], [gamma, beta]: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+fn norm_gelu_rows<const FMA: bool>(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+    for sweep in y.chunks_mut((SWEEP / d).max(1) * d) {
+        for row in sweep.chunks_mut(d) {
+            normalize_row::<FMA>(row, norm, film);
+        }
+        for v in sweep.iter_mut() {
+            *v = gelu::<FMA>(*v);
+        }
+    }
+}
+
+/// LN(y)·scale + shift of one row, in place; without `film`, LN(y).
+#[inline(always)]
+fn normalize_row<const FMA: bool>(y: &mut [f32], [gamma, beta]: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
     let n = y.len() as f32;
     let mean = lane_sum(y, |v| v) / n;
     let var = lane_sum(y, |v| (v - mean) * (v - mean)) / n;
@@ -188,12 +223,12 @@ fn norm_gelu_row<const FMA: bool>(y: &mut [f32], [gamma, beta]: [&[f32]; 2], fil
     match film {
         Some([scale, shift]) => {
             for (((y, g), b), (s, t)) in normed.zip(scale.iter().zip(shift)) {
-                *y = gelu::<FMA>(madd::<FMA>(madd::<FMA>((*y - mean) * inv, *g, *b), *s, *t));
+                *y = madd::<FMA>(madd::<FMA>((*y - mean) * inv, *g, *b), *s, *t);
             }
         }
         None => {
             for ((y, g), b) in normed {
-                *y = gelu::<FMA>(madd::<FMA>((*y - mean) * inv, *g, *b));
+                *y = madd::<FMA>((*y - mean) * inv, *g, *b);
             }
         }
     }

@@ -272,14 +272,7 @@ fn gelu<const FMA: bool>(u: f32) -> f32 {
 #[inline(always)]
 fn erf<const FMA: bool>(x: f32) -> f32 {
     /// a₆ … a₁, Horner's order.
-    const A: [f32; 6] = [
-        4.306_38e-5,
-        2.765_672e-4,
-        1.520_143e-4,
-        9.270_527e-3,
-        4.228_201e-2,
-        7.052_307_6e-2,
-    ];
+    const A: [f32; 6] = [4.306_38e-5, 2.765_672e-4, 1.520_143e-4, 9.270_527e-3, 4.228_201e-2, 7.052_307_6e-2];
     let ax = x.abs();
     let p = madd::<FMA>(A[1..].iter().fold(A[0], |p, &a| madd::<FMA>(p, ax, a)), ax, 1.0);
     let p4 = (p * p) * (p * p);

@@ -7,8 +7,8 @@
 //! sweeps it once more, and a LayerNorm–GELU pair is several such sweeps. The denoiser runs
 //! thousands of latents per sampling step through widths of 8 to 128, where that cost is most of
 //! the time. A frozen copy instead runs the whole network over a tile of rows at a time: one gemm
-//! per layer, the elementwise work fused into one pass over the tile, the intermediates small enough to
-//! stay in cache. The copies are read once per sampling call, not per step.
+//! per layer, the elementwise work fused into one pass over the tile, the intermediates small
+//! enough to stay in cache. The copies are read once per sampling call, not per step.
 
 use super::dense::{Mat, matmul};
 use super::norm_gelu::norm_gelu_rows_in_place;

@@ -199,7 +199,7 @@ unsafe fn norm_gelu_avx2(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Optio
 }
 
 /// The pass, written so that every loop vectorises: sums over independent lanes, and a
-/// branch-free GELU whose erf and exp are polynomials rather than libm calls.
+/// branch-free GELU whose erf is a polynomial rather than a libm call.
 #[inline(always)]
 fn norm_gelu_rows<const FMA: bool>(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
     for sweep in y.chunks_mut((SWEEP / d).max(1) * d) {
@@ -275,8 +275,7 @@ fn erf<const FMA: bool>(x: f32) -> f32 {
     const A: [f32; 6] = [4.306_38e-5, 2.765_672e-4, 1.520_143e-4, 9.270_527e-3, 4.228_201e-2, 7.052_307_6e-2];
     let ax = x.abs();
     let p = madd::<FMA>(A[1..].iter().fold(A[0], |p, &a| madd::<FMA>(p, ax, a)), ax, 1.0);
-    let p4 = (p * p) * (p * p);
-    let p16 = (p4 * p4) * (p4 * p4);
+    let p16 = (0..4).fold(p, |power, _| power * power);
     (1.0 - 1.0 / p16).copysign(x)
 }
 

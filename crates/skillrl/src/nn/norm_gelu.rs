@@ -125,10 +125,7 @@ pub fn forward(x: &[f32], d: usize, norm: [&[f32]; 2], film: Option<([&[f32]; 2]
     let mut out = x.to_vec();
     // Rows `first..` of the output, in place, cut where the FiLM row changes.
     let rows_pass = |first: usize, y: &mut [f32]| {
-        let mut r = first;
-        for run in split_at_groups(y, d, first, group) {
-            let k = r / group;
-            r += run.len() / d;
+        for (k, run) in split_at_groups(y, d, first, group) {
             let film = film.map(|([scale, shift], _)| [&scale[k * d..(k + 1) * d], &shift[k * d..(k + 1) * d]]);
             norm_gelu_rows_in_place(run, d, norm, film);
         }
@@ -144,8 +141,8 @@ pub fn forward(x: &[f32], d: usize, norm: [&[f32]; 2], film: Option<([&[f32]; 2]
 }
 
 /// `y`'s `d`-wide rows, numbered from `first`, cut into runs that each stay within one group of
-/// `group` rows.
-fn split_at_groups(y: &mut [f32], d: usize, first: usize, group: usize) -> impl Iterator<Item = &mut [f32]> {
+/// `group` rows, each with its group's index.
+fn split_at_groups(y: &mut [f32], d: usize, first: usize, group: usize) -> impl Iterator<Item = (usize, &mut [f32])> {
     let mut rest = y;
     let mut r = first;
     std::iter::from_fn(move || {
@@ -155,8 +152,9 @@ fn split_at_groups(y: &mut [f32], d: usize, first: usize, group: usize) -> impl 
         let rows = (group - r % group).min(rest.len() / d);
         let (run, tail) = std::mem::take(&mut rest).split_at_mut(rows * d);
         rest = tail;
+        let k = r / group;
         r += rows;
-        Some(run)
+        Some((k, run))
     })
 }
 

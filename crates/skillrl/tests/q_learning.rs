@@ -12,7 +12,8 @@ use rand::RngExt;
 use skillrl::Error;
 use skillrl::nn::{self, Module, OptimConfig, named_params, tensor_from, to_vec};
 use skillrl::q::{
-    PriorityKind, QArch, QBatch, QLearner, QLearnerConfig, QNet, QNetConfig, Replay, ReplayConfig, SumTree, TargetRule, support_targets,
+    HostQNet, PriorityKind, QArch, QBatch, QLearner, QLearnerConfig, QNet, QNetConfig, Replay, ReplayConfig, SumTree, TargetRule,
+    support_targets,
 };
 use skillrl::rng;
 
@@ -268,6 +269,35 @@ fn forward_support_equals_forward_on_repeated_rows() {
         let off = to_vec(frozen.forward_support(tensor_from(&states, [b, s], &plain), tensor_from(&support, [b, n, z], &plain)));
         let worst = off.iter().zip(&fast).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
         assert!(worst < 1e-5, "{arch:?} off autodiff: {off:?} vs {fast:?}");
+    }
+}
+
+#[test]
+fn host_scoring_is_the_burn_path_bit_for_bit() {
+    // The host copy scores support sets for the targets and the policy on flex; it must give
+    // exactly the values of the network it copies, so that switching paths changes no result.
+    // Shapes: one state (a decision), several states with sets that are not multiples of a tile
+    // (64), a set of one latent.
+    let plain = nn::device().without_autodiff();
+    let (s, z) = (7, 4);
+    for arch in [QArch::Reference, QArch::Mlp { hidden: 128, layers: 4 }] {
+        let net = QNet::new(&QNetConfig { arch }, s, z, 42, &plain).unwrap();
+        let host = HostQNet::new(&net);
+        for (b, n) in [(1, 50), (3, 70), (5, 1), (2, 129)] {
+            let mut rng = rng::seeded(b as u64 * 1000 + n as u64);
+            let states = uniform_values(&mut rng, b * s);
+            let support = uniform_values(&mut rng, b * n * z);
+            let burn = to_vec(net.forward_support(tensor_from(&states, [b, s], &plain), tensor_from(&support, [b, n, z], &plain)));
+            let ours = host.forward_support(&states, &support);
+            assert_eq!(ours.len(), b * n);
+            let same = ours.iter().zip(&burn).all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{arch:?}, {b} states × {n}: host {ours:?} against burn {burn:?}");
+            // A state's values do not depend on the others in the call.
+            if b > 1 {
+                let alone = host.forward_support(&states[s..2 * s], &support[n * z..2 * n * z]);
+                assert_eq!(alone, ours[n..2 * n], "{arch:?}: state 1 scored alone");
+            }
+        }
     }
 }
 

@@ -461,13 +461,6 @@ impl HostTime {
     }
 }
 
-/// Latents per task of the host pass: every intermediate of a tile (at most 128 wide) then takes
-/// 32 KiB, so that a tile's whole trip through the network stays in this CPU's L2. Tiles of 64,
-/// 128 and 256 rows measured within 15% of each other (DDIM-10 for 100 × 50 latents). Cutting one
-/// state's 50 latents into two tiles, so that a single episode's decision used both cores,
-/// measured no faster (the second worker's wake-up costs what the halved tile saves).
-const TILE_ROWS: usize = 64;
-
 /// The denoiser's body (input layer, blocks, levels, output layer) frozen on the host: the
 /// network of [`Denoiser::forward`] with the same arithmetic, run tile by tile.
 struct HostBody {
@@ -492,7 +485,7 @@ impl HostBody {
                 .blocks
                 .iter()
                 .map(|b| {
-                    let fc1_x = FrozenLinear::input_rows(&b.fc1, 0, b.width());
+                    let fc1_x = FrozenLinear::input_rows(&b.fc1, 0, b.width(), false);
                     (fc1_x, FrozenLinear::new(&b.fc2), FrozenNorm::new(&b.norm))
                 })
                 .collect(),
@@ -500,50 +493,41 @@ impl HostBody {
         }
     }
 
-    /// x̂₀ for the latents `z` `[R, Z]`, grouped by the condition rows of `cond`, at `time`.
-    ///
-    /// The tiles never straddle two groups of `group` latents (one state's samples): each group
-    /// is cut into tiles from its first latent. A latent's arithmetic, gemm's blocking included,
-    /// then does not depend on which other states share the call, so that an episode's actions do
-    /// not depend on its batch (`tests/diffusion_prior.rs`), in the ∅ pass as well.
+    /// x̂₀ for the latents `z` `[R, Z]`, grouped by the condition rows of `cond`, at `time`, in
+    /// tiles of one group of `group` latents (one state's samples) at most
+    /// ([`nn::frozen::group_tiles`]: an episode's actions do not depend on its batch,
+    /// `tests/diffusion_prior.rs`, in the ∅ pass as well).
     fn forward(&self, z: &[f32], cond: &HostCondition, time: &HostTime, group: usize) -> Vec<f32> {
         let z_dim = self.output.output();
         let rows = z.len() / z_dim;
         assert_eq!(rows % cond.rows, 0, "{rows} latents do not split over {} condition rows", cond.rows);
-        assert_eq!(rows % group, 0, "{rows} latents do not split into groups of {group}");
         let per_cond_row = rows / cond.rows;
-        let tiles: Vec<(usize, usize)> = (0..rows)
-            .step_by(group)
-            .flat_map(|g| {
-                (g..g + group)
-                    .step_by(TILE_ROWS)
-                    .map(move |start| (start, TILE_ROWS.min(g + group - start)))
-            })
-            .collect();
-        let outputs: Vec<Vec<f32>> = tiles
+        let outputs: Vec<Vec<f32>> = nn::frozen::group_tiles(rows, group)
             .par_iter()
             .map(|&(start, len)| {
+                // A group lies within one condition row's latents (`group` is theirs, or the ∅
+                // pass has one row for all), and a tile within a group.
+                let cond_row = start / per_cond_row;
+                debug_assert_eq!((start + len - 1) / per_cond_row, cond_row);
                 let mut out = vec![0.0f32; len * z_dim];
-                let cond_row = |i: usize| (start + i) / per_cond_row;
-                self.tile(&z[start * z_dim..(start + len) * z_dim], &mut out, &cond_row, cond, time);
+                self.tile(&z[start * z_dim..(start + len) * z_dim], &mut out, cond_row, cond, time);
                 out
             })
             .collect();
         outputs.concat()
     }
 
-    /// [`Denoiser::forward`] for one tile of latents; `cond_row(i)` is the condition row of the
-    /// tile's latent i.
-    fn tile(&self, z: &[f32], out: &mut [f32], cond_row: &dyn Fn(usize) -> usize, cond: &HostCondition, time: &HostTime) {
+    /// [`Denoiser::forward`] for one tile of latents, all of condition row `cond_row`.
+    fn tile(&self, z: &[f32], out: &mut [f32], cond_row: usize, cond: &HostCondition, time: &HostTime) {
         let levels = self.down.len() + 1;
         let run = |i: usize, x: &[f32]| self.block(i, x, cond_row, cond, time);
         let level = |i: usize, linear: &FrozenLinear, x: &[f32]| {
-            let mut y = self.linear(linear, x);
+            let mut y = linear.apply(x);
             self.level_norms[i].gelu_rows(&mut y, None);
             y
         };
 
-        let x0 = self.linear(&self.input, z);
+        let x0 = self.input.apply(z);
         let mut skips = vec![run(0, &x0)];
         for i in 1..levels {
             let x = level(i, &self.down[i - 1], &skips[i - 1]);
@@ -560,26 +544,15 @@ impl HostBody {
         self.output.forward(&u, out);
     }
 
-    /// `linear` applied to the rows of `x`, into a new buffer.
-    fn linear(&self, linear: &FrozenLinear, x: &[f32]) -> Vec<f32> {
-        let mut y = vec![0.0f32; x.len() / linear.input() * linear.output()];
-        linear.forward(x, &mut y);
-        y
-    }
-
-    /// [`ResBlock::forward`] of block `i` on the tile `x`.
-    fn block(&self, i: usize, x: &[f32], cond_row: &dyn Fn(usize) -> usize, cond: &HostCondition, time: &HostTime) -> Vec<f32> {
+    /// [`ResBlock::forward`] of block `i` on the tile `x`, of condition row `cond_row`.
+    fn block(&self, i: usize, x: &[f32], cond_row: usize, cond: &HostCondition, time: &HostTime) -> Vec<f32> {
         let (fc1_x, fc2, norm) = &self.blocks[i];
         let d = fc2.output();
-        let c = &cond.terms[i];
         let [scale, shift] = &time.0[i];
-        let mut h = self.linear(fc1_x, x);
-        for (r, row) in h.chunks_mut(d).enumerate() {
-            let k = cond_row(r);
-            add(row, &c[k * d..(k + 1) * d]);
-        }
+        // The condition's term (its half of fc1 and the bias) is the tile's bias.
+        let mut h = fc1_x.apply_with_bias(x, &cond.terms[i][cond_row * d..(cond_row + 1) * d]);
         norm.gelu_rows(&mut h, Some([scale, shift]));
-        let mut y = self.linear(fc2, &h);
+        let mut y = fc2.apply(&h);
         norm.gelu_rows(&mut y, None);
         add(&mut y, x);
         y

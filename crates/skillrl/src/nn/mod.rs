@@ -49,7 +49,7 @@ pub use burn::tensor::{Bool, Device, Distribution, Gradients, Int, Shape, Tensor
 
 pub use checkpoint::{load, save};
 pub use embed::sinusoidal;
-pub use frozen::{FrozenLinear, FrozenNorm};
+pub use frozen::{FrozenLinear, FrozenMlp, FrozenNorm};
 pub use gaussian::{DiagGaussian, GaussianHead, GaussianHeadConfig, kl};
 pub use gaussian_mlp::{GaussianMlp, GaussianMlpConfig};
 pub use gru::{Gru, GruConfig};

@@ -20,7 +20,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::network::{QNet, QNetConfig};
+use super::network::{HostQNet, QNet, QNetConfig};
 use super::replay::ReplayConfig;
 use super::target::{SupportTargets, TargetRule, first_argmax, support_targets};
 use crate::error::{Error, Result};
@@ -182,6 +182,9 @@ pub struct QLearner {
     /// optimisers (which take the module by value) and put them back.
     critics: Vec<Critic>,
     updates: u64,
+    /// The online nets frozen on the host, once [`into_inference`](Self::into_inference) has
+    /// fixed them, where the device is flex.
+    frozen: Option<[HostQNet; 2]>,
 }
 
 /// File names inside a learner directory ([`QLearner::save`]).
@@ -234,6 +237,7 @@ impl QLearner {
             device: device.clone(),
             critics,
             updates: 0,
+            frozen: None,
         })
     }
 
@@ -284,14 +288,19 @@ impl QLearner {
     /// with the support index each bootstrap used.
     pub fn targets(&self, batch: &QBatch) -> Result<SupportTargets> {
         self.check_dims(batch)?;
-        let (b, n) = (batch.len(), batch.n_support);
-        // Off autodiff: the support sets are most of an update's work, need no graph, and take the
-        // fused LayerNorm–GELU pass there (`Module::valid` copies handles, not weights).
-        let device = self.device.clone().without_autodiff();
-        let next = nn::tensor_from(&batch.next_states, [b, batch.state_dim], &device);
-        let support = nn::tensor_from(&batch.support, [b, n, batch.z_dim], &device);
-        let score = |j: usize| nn::to_vec(self.target(j).clone().valid().forward_support(next.clone(), support.clone()));
-        let (q0, q1) = (score(0), score(1));
+        let n = batch.n_support;
+        let (q0, q1) = if nn::flex::runs_on_flex(&self.device) {
+            let score = |j: usize| HostQNet::new(self.target(j)).forward_support(&batch.next_states, &batch.support);
+            (score(0), score(1))
+        } else {
+            // Off autodiff: the support sets are most of an update's work and need no graph
+            // (`Module::valid` copies handles, not weights).
+            let device = self.device.clone().without_autodiff();
+            let next = nn::tensor_from(&batch.next_states, [batch.len(), batch.state_dim], &device);
+            let support = nn::tensor_from(&batch.support, [batch.len(), n, batch.z_dim], &device);
+            let score = |j: usize| nn::to_vec(self.target(j).clone().valid().forward_support(next.clone(), support.clone()));
+            (score(0), score(1))
+        };
         Ok(support_targets(
             self.config.target_rule,
             [&q0, &q1],
@@ -392,6 +401,7 @@ impl QLearner {
     /// forward pass on the autodiff device leaves graph entries that only later backward passes
     /// sweep; an evaluation would pile them up.) Such a learner can no longer be trained.
     pub fn into_inference(mut self) -> Self {
+        self.frozen = nn::flex::runs_on_flex(&self.device).then(|| [0, 1].map(|j| HostQNet::new(self.online(j))));
         self.critics = self
             .critics
             .into_iter()
@@ -407,9 +417,18 @@ impl QLearner {
     /// latents `[B, n, Z]`: max_k min_j Q_j(s, z_k) under the online nets, and that k.
     pub fn value(&self, states: Tensor<2>, support: Tensor<3>) -> (Vec<f32>, Vec<usize>) {
         let [b, n, _] = support.dims();
-        let q0 = self.online(0).forward_support(states.clone(), support.clone());
-        let q1 = self.online(1).forward_support(states, support);
-        let min = nn::to_vec(q0.min_pair(q1));
+        let min = match &self.frozen {
+            Some(nets) => {
+                let (states, support) = (nn::to_vec(states), nn::to_vec(support));
+                let [q0, q1] = nets.each_ref().map(|net| net.forward_support(&states, &support));
+                q0.iter().zip(&q1).map(|(a, b)| a.min(*b)).collect()
+            }
+            None => {
+                let q0 = self.online(0).forward_support(states.clone(), support.clone());
+                let q1 = self.online(1).forward_support(states, support);
+                nn::to_vec(q0.min_pair(q1))
+            }
+        };
         (0..b)
             .map(|i| {
                 let row = &min[i * n..(i + 1) * n];
@@ -473,6 +492,7 @@ impl QLearner {
             device: device.clone(),
             critics,
             updates: state.updates,
+            frozen: None,
         })
     }
 }

@@ -23,7 +23,7 @@ pub mod support;
 pub mod target;
 
 pub use learner::{QBatch, QLearner, QLearnerConfig, QUpdate};
-pub use network::{QArch, QNet, QNetConfig};
+pub use network::{HostQNet, QArch, QNet, QNetConfig};
 pub use replay::{PriorityKind, Replay, ReplayConfig};
 pub use stage::{QStageConfig, TerminalRule, build_support, train_q, trained_learner};
 pub use sum_tree::SumTree;

@@ -20,11 +20,23 @@
 //! thirds of the joint layer leave the inner loop). The joint weight is one parameter, sliced at
 //! run time, so the checkpoint and the initialisation are exactly those of a Linear on the
 //! concatenation.
+//!
+//! # On the host
+//!
+//! Scoring needs no gradients, and through burn the per-op cost dominates it: one decision's 50
+//! candidates took 234 µs for both reference nets, for about 4 M multiply-adds. [`HostQNet`] is a
+//! frozen copy that runs [`QNet::forward_support`] tile by tile on plain arrays, the way the
+//! denoiser's sampling pass does ([`crate::nn::frozen`]), with the same arithmetic, so its values
+//! are the burn path's bit for bit on flex (tested).
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::nn::{self, Activation, Device, LayerNorm, LayerNormConfig, Linear, LinearConfig, Mlp, MlpConfig, Module, Tensor};
+use crate::nn::{
+    self, Activation, Device, FrozenLinear, FrozenMlp, FrozenNorm, LayerNorm, LayerNormConfig, Linear, LinearConfig, Mlp, MlpConfig,
+    Module, Tensor,
+};
 
 /// Which Q-network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -252,5 +264,99 @@ impl QNet {
             .reshape([b, n, hidden]);
         let x = per_pair + per_state.unsqueeze_dim::<3>(1);
         self.head(x).reshape([b, n])
+    }
+}
+
+/// A [`QNet`] frozen on the host, for scoring support sets without burn (module docs).
+#[derive(Debug, Clone)]
+pub struct HostQNet {
+    state_branch: Option<HostBranch>,
+    latent_branch: Option<HostBranch>,
+    /// The joint Linear's state rows, with its bias, and its latent rows.
+    joint: [FrozenLinear; 2],
+    joint_norm: FrozenNorm,
+    tail: FrozenMlp,
+    state_dim: usize,
+    z_dim: usize,
+}
+
+/// A [`Branch`] frozen on the host.
+#[derive(Debug, Clone)]
+struct HostBranch {
+    mlp: FrozenMlp,
+    norm: FrozenNorm,
+}
+
+impl HostBranch {
+    fn new(branch: &Branch) -> Self {
+        HostBranch {
+            mlp: FrozenMlp::new(&branch.mlp),
+            norm: FrozenNorm::new(&branch.norm),
+        }
+    }
+
+    /// The branch's features of the rows of `x`, or the rows themselves without a branch.
+    fn encode(branch: &Option<HostBranch>, x: &[f32]) -> Vec<f32> {
+        match branch {
+            Some(b) => {
+                let mut y = b.mlp.forward(x);
+                b.norm.gelu_rows(&mut y, None);
+                y
+            }
+            None => x.to_vec(),
+        }
+    }
+}
+
+impl HostQNet {
+    /// A copy of `net`'s current weights.
+    pub fn new(net: &QNet) -> Self {
+        let rows = net.joint.weight.val().dims()[0];
+        HostQNet {
+            state_branch: net.state_branch.as_ref().map(HostBranch::new),
+            latent_branch: net.latent_branch.as_ref().map(HostBranch::new),
+            joint: [
+                FrozenLinear::input_rows(&net.joint, 0, net.state_width, true),
+                FrozenLinear::input_rows(&net.joint, net.state_width, rows - net.state_width, false),
+            ],
+            joint_norm: FrozenNorm::new(&net.joint_norm),
+            tail: FrozenMlp::new(&net.tail),
+            state_dim: net.state_dim,
+            z_dim: net.z_dim,
+        }
+    }
+
+    /// [`QNet::forward_support`] on host arrays: Q(s_i, z_ik) `[B·n]` for states `[B, S]` and
+    /// support sets `[B, n, Z]`, in tiles within one state's set ([`nn::frozen::group_tiles`]),
+    /// so that a state's values do not depend on the other states of the call.
+    ///
+    /// # Panics
+    /// On arrays whose sizes do not match the network or each other (a caller bug).
+    pub fn forward_support(&self, states: &[f32], support: &[f32]) -> Vec<f32> {
+        let (s, z) = (self.state_dim, self.z_dim);
+        let b = states.len() / s;
+        assert!(
+            b > 0 && states.len() == b * s && support.len().is_multiple_of(b * z) && !support.is_empty(),
+            "HostQNet::forward_support: {} state values and {} support values for a net of state_dim {s} and z_dim {z}",
+            states.len(),
+            support.len()
+        );
+        let n = support.len() / (b * z);
+        let per_state = self.joint[0].apply(&HostBranch::encode(&self.state_branch, states));
+        let hidden = self.joint[0].output();
+        let tiles: Vec<Vec<f32>> = nn::frozen::group_tiles(b * n, n)
+            .par_iter()
+            .map(|&(start, len)| {
+                let latents = HostBranch::encode(&self.latent_branch, &support[start * z..(start + len) * z]);
+                let mut x = self.joint[1].apply(&latents);
+                let state = &per_state[start / n * hidden..(start / n + 1) * hidden];
+                for row in x.chunks_mut(hidden) {
+                    row.iter_mut().zip(state).for_each(|(x, s)| *x += s);
+                }
+                self.joint_norm.gelu_rows(&mut x, None);
+                self.tail.forward(&x)
+            })
+            .collect();
+        tiles.concat()
     }
 }

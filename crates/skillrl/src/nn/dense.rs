@@ -6,8 +6,8 @@
 //!
 //! The host denoiser multiplies tiles of 50–64 latents by weights 8 to 128 wide, about twenty
 //! products per tile and step, each a few hundred thousand multiply-adds. At that size the gemm
-//! crate's driver (blocking, packing both operands, dispatch) cost about half as much as its
-//! microkernel did in a profile of one decision. The weights are row-major, so their rows are
+//! crate's driver (blocking, packing both operands, dispatch) took 12.7% of a profile of one
+//! decision, against 30% for its microkernels. The weights are row-major, so their rows are
 //! already the contiguous vectors a microkernel reads, and everything fits in L1/L2: the direct
 //! kernel reads both operands where they lie. Its arithmetic is the gemm crate's, FMA by FMA (one
 //! chain per output over k in order, then one add to the destination), so its results are the
@@ -82,6 +82,7 @@ pub fn matmul_bias(dst: &mut [f32], a: Mat, b: Mat, bias: &[f32]) {
     product(dst, a, b, Epilogue::Bias(bias));
 }
 
+/// Every product's one implementation: the direct kernel where it fits, else the gemm crate.
 fn product(dst: &mut [f32], a: Mat, b: Mat, epilogue: Epilogue) {
     assert_eq!(a.cols, b.rows, "matmul: inner dimensions differ");
     let (m, n) = (a.rows, b.cols);

@@ -71,11 +71,6 @@ impl FrozenLinear {
         }
     }
 
-    /// Input features.
-    pub fn input(&self) -> usize {
-        self.input
-    }
-
     /// Output features.
     pub fn output(&self) -> usize {
         self.output

@@ -79,27 +79,26 @@ impl FrozenLinear {
     /// `y = x·W + b` for the rows of `x` (`[rows, input]` → `[rows, output]`, row-major), the
     /// bias added to the product as burn's Linear adds it ([`matmul_bias`]).
     pub fn forward(&self, x: &[f32], y: &mut [f32]) {
-        let rows = x.len() / self.input;
-        assert_eq!(y.len(), rows * self.output, "frozen linear: output buffer of the wrong size");
-        let (a, w) = (Mat::new(x, rows, self.input), Mat::new(&self.weight, self.input, self.output));
-        match &self.bias {
-            Some(bias) => matmul_bias(y, a, w, bias),
-            None => matmul(y, a, w, false),
-        }
+        self.product(x, y, self.bias.as_deref());
     }
 
     /// `x·W + bias` into a new buffer, with a bias of the caller's (`output` values, for every
     /// row) in place of the layer's own: a per-call term such as a condition's.
     pub fn apply_with_bias(&self, x: &[f32], bias: &[f32]) -> Vec<f32> {
-        let rows = x.len() / self.input;
-        let mut y = vec![0.0f32; rows * self.output];
-        matmul_bias(
-            &mut y,
-            Mat::new(x, rows, self.input),
-            Mat::new(&self.weight, self.input, self.output),
-            bias,
-        );
+        let mut y = vec![0.0f32; x.len() / self.input * self.output];
+        self.product(x, &mut y, Some(bias));
         y
+    }
+
+    /// `y = x·W`, plus `bias` on every row.
+    fn product(&self, x: &[f32], y: &mut [f32], bias: Option<&[f32]>) {
+        let rows = x.len() / self.input;
+        assert_eq!(y.len(), rows * self.output, "frozen linear: output buffer of the wrong size");
+        let (a, w) = (Mat::new(x, rows, self.input), Mat::new(&self.weight, self.input, self.output));
+        match bias {
+            Some(bias) => matmul_bias(y, a, w, bias),
+            None => matmul(y, a, w, false),
+        }
     }
 
     /// [`forward`](Self::forward) into a new buffer.
@@ -155,11 +154,6 @@ impl FrozenMlp {
             layers: mlp.layers.iter().map(FrozenLinear::new).collect(),
             norms: mlp.norms.iter().map(FrozenNorm::new).collect(),
         }
-    }
-
-    /// Output features.
-    pub fn output(&self) -> usize {
-        self.layers.last().expect("an MLP has a layer").output()
     }
 
     /// The network on the rows of `x`, into a new buffer.

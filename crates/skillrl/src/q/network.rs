@@ -29,6 +29,8 @@
 //! denoiser's sampling pass does ([`crate::nn::frozen`]), with the same arithmetic, so its values
 //! are the burn path's bit for bit on flex (tested).
 
+use std::borrow::Cow;
+
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -296,14 +298,14 @@ impl HostBranch {
     }
 
     /// The branch's features of the rows of `x`, or the rows themselves without a branch.
-    fn encode(branch: &Option<HostBranch>, x: &[f32]) -> Vec<f32> {
+    fn encode<'a>(branch: &Option<HostBranch>, x: &'a [f32]) -> Cow<'a, [f32]> {
         match branch {
             Some(b) => {
                 let mut y = b.mlp.forward(x);
                 b.norm.gelu_rows(&mut y, None);
-                y
+                Cow::Owned(y)
             }
-            None => x.to_vec(),
+            None => Cow::Borrowed(x),
         }
     }
 }
@@ -348,11 +350,9 @@ impl HostQNet {
             .par_iter()
             .map(|&(start, len)| {
                 let latents = HostBranch::encode(&self.latent_branch, &support[start * z..(start + len) * z]);
-                let mut x = self.joint[1].apply(&latents);
+                // The state's block is the tile's bias: added to the product, as burn adds it.
                 let state = &per_state[start / n * hidden..(start / n + 1) * hidden];
-                for row in x.chunks_mut(hidden) {
-                    row.iter_mut().zip(state).for_each(|(x, s)| *x += s);
-                }
+                let mut x = self.joint[1].apply_with_bias(&latents, state);
                 self.joint_norm.gelu_rows(&mut x, None);
                 self.tail.forward(&x)
             })

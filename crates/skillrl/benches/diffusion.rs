@@ -5,7 +5,9 @@
 //!   condition/time terms vs the plain per-sample call on repeated rows (what the reference does);
 //! - `prior_sample`: a whole draw of the 5000 latents with the reference's DDPM (100 steps + 5
 //!   extra), DDIM with 10 steps and DPM-Solver++(2M) with 10 steps. Latents/s = 5000 / time;
-//!   the throughput criterion prints is in FLOPs (bench/peer/README.md).
+//!   the throughput criterion prints is in FLOPs (bench/peer/README.md);
+//! - `norm_gelu_50xd`: the fused LayerNorm–FiLM–GELU pass ([`nn::norm_gelu::forward`]) on one
+//!   state's 50 latents at each of the denoiser's widths, 22 of which a sampling step runs.
 
 use std::hint::black_box;
 
@@ -86,5 +88,25 @@ fn prior_sample(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, denoiser_forward, prior_sample);
+fn norm_gelu(c: &mut Criterion) {
+    let mut group = c.benchmark_group("norm_gelu_50xd");
+    for d in [8, 16, 32, 128] {
+        let wave = |n: usize, f: f32| -> Vec<f32> { (0..n).map(|i| (i as f32 * f).sin()).collect() };
+        let (x, gamma, beta, scale, shift) = (wave(SAMPLES * d, 0.37), wave(d, 0.1), wave(d, 0.2), wave(d, 0.3), wave(d, 0.4));
+        group.throughput(Throughput::Elements((SAMPLES * d) as u64));
+        group.bench_function(format!("d{d}"), |b| {
+            b.iter(|| {
+                black_box(nn::norm_gelu::forward(
+                    black_box(&x),
+                    d,
+                    [&gamma, &beta],
+                    Some(([&scale, &shift], 1)),
+                ))
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, denoiser_forward, prior_sample, norm_gelu);
 criterion_main!(benches);

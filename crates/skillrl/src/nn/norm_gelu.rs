@@ -185,7 +185,8 @@ pub(crate) fn norm_gelu_rows_in_place(y: &mut [f32], d: usize, norm: [&[f32]; 2]
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn norm_gelu_avx512(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
-    norm_gelu_rows::<true>(y, d, norm, film);
+    // The closure inherits the function's AVX-512F, which `normalize_block` needs.
+    norm_gelu_sweeps::<true>(y, d, |block| avx512::normalize_block(block, d, norm, film));
 }
 
 /// [`norm_gelu_rows`] compiled for AVX2: the builds target baseline x86-64 (SSE2), where the
@@ -196,14 +197,25 @@ unsafe fn norm_gelu_avx2(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Optio
     norm_gelu_rows::<true>(y, d, norm, film);
 }
 
-/// The pass, written so that every loop vectorises: sums over independent lanes, and a
-/// branch-free GELU whose erf is a polynomial rather than a libm call.
+/// The pass in portable code, a row at a time, written so that every loop vectorises: sums over
+/// independent lanes, and a branch-free GELU whose erf is a polynomial rather than a libm call.
 #[inline(always)]
 fn norm_gelu_rows<const FMA: bool>(y: &mut [f32], d: usize, norm: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
-    for sweep in y.chunks_mut((SWEEP / d).max(1) * d) {
-        for row in sweep.chunks_mut(d) {
+    norm_gelu_sweeps::<FMA>(y, d, |block| {
+        for row in block.chunks_mut(d) {
             normalize_row::<FMA>(row, norm, film);
         }
+    });
+}
+
+/// The pass over sweeps of about [`SWEEP`] elements, a whole number of blocks of [`LANES`] rows:
+/// `normalize_block` normalises each block's rows in place (moments, then both affine maps), and
+/// then GELU runs over the sweep.
+#[inline(always)]
+fn norm_gelu_sweeps<const FMA: bool>(y: &mut [f32], d: usize, mut normalize_block: impl FnMut(&mut [f32])) {
+    let sweep_rows = (SWEEP / d).max(1).next_multiple_of(LANES);
+    for sweep in y.chunks_mut(sweep_rows * d) {
+        sweep.chunks_mut(LANES * d).for_each(&mut normalize_block);
         for v in sweep.iter_mut() {
             *v = gelu::<FMA>(*v);
         }
@@ -232,11 +244,13 @@ fn normalize_row<const FMA: bool>(y: &mut [f32], [gamma, beta]: [&[f32]; 2], fil
     }
 }
 
+/// Vector lanes of the row sums, and rows per block of the AVX-512 pass.
+const LANES: usize = 16;
+
 /// Σ f(x) over 16 independent partial sums, which the compiler keeps in vector registers (a
 /// single running f32 sum cannot be reordered, so it stays scalar).
 #[inline(always)]
 fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    const LANES: usize = 16;
     let mut acc = [0.0f32; LANES];
     let chunks = x.chunks_exact(LANES);
     let rest: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
@@ -246,6 +260,124 @@ fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
         }
     }
     acc.iter().sum::<f32>() + rest
+}
+
+/// The AVX-512 pass's block normaliser: [`normalize_row`] for up to 16 rows at once, with the
+/// same operations in the same order, so the same bits (the tests compare the two passes).
+///
+/// # Why
+///
+/// A row's moments are two chains of dependent adds (its 16 lane sums added one after another,
+/// for the mean and then the variance) with a square root and a division behind them, and at the
+/// denoiser's widths of 8 to 128 a row is too short to hide them; rows narrower than 16 also fall
+/// to scalar loops. Here the chains of 16 rows run side by side, one row per vector lane: a row's
+/// lane sums are gathered across rows, and a narrow row's elements are gathered column by column
+/// (`cargo bench --bench diffusion -- norm_gelu` times the pass at the denoiser's widths).
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{EPSILON, LANES};
+
+    /// Normalises the `d`-wide rows of `block` (at most [`LANES`]) in place:
+    /// ((y − mean)·inv)·γ + β, then ·scale + shift with `film`, with FMA.
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn normalize_block(block: &mut [f32], d: usize, [gamma, beta]: [&[f32]; 2], film: Option<[&[f32]; 2]>) {
+        let count = block.len() / d;
+        debug_assert!((1..=LANES).contains(&count) && block.len() == count * d);
+        // Lane r reads row r; the lanes past the block read its last row, and are discarded.
+        let rows: [i32; LANES] = std::array::from_fn(|r| (r.min(count - 1) * d) as i32);
+        // SAFETY: `rows` holds offsets of rows of `block`, and the sums read columns 0..d.
+        let (mean, inv) = unsafe {
+            let rows = _mm512_loadu_epi32(rows.as_ptr());
+            let n = _mm512_set1_ps(d as f32);
+            let mean = _mm512_div_ps(lane_sums(block, d, count, rows, None), n);
+            let var = _mm512_div_ps(lane_sums(block, d, count, rows, Some(mean)), n);
+            let inv = _mm512_div_ps(_mm512_set1_ps(1.0), _mm512_sqrt_ps(_mm512_add_ps(var, _mm512_set1_ps(EPSILON))));
+            (to_array(mean), to_array(inv))
+        };
+        let full = d / LANES * LANES;
+        let tail: __mmask16 = ((1u32 << (d - full)) - 1) as u16;
+        for (r, row) in block.chunks_exact_mut(d).enumerate() {
+            let (m, i) = (_mm512_set1_ps(mean[r]), _mm512_set1_ps(inv[r]));
+            let mut k = 0;
+            while k < d {
+                let lanes = if k < full { u16::MAX } else { tail };
+                // SAFETY: the masked lanes are k..min(k + 16, d), inside the row and the maps.
+                unsafe {
+                    let load = |p: &[f32]| _mm512_maskz_loadu_ps(lanes, p.as_ptr().add(k));
+                    let mut h = _mm512_fmadd_ps(_mm512_mul_ps(_mm512_sub_ps(load(row), m), i), load(gamma), load(beta));
+                    if let Some([scale, shift]) = film {
+                        h = _mm512_fmadd_ps(h, load(scale), load(shift));
+                    }
+                    _mm512_mask_storeu_ps(row.as_mut_ptr().add(k), lanes, h);
+                }
+                k += LANES;
+            }
+        }
+    }
+
+    /// [`super::lane_sum`] of every row of `block`, row r in lane r, with f(x) = x (`center`
+    /// None) or (x − center_r)²: the full chunks' 16 partial sums per row, added one after
+    /// another from −0.0 (as `Iterator::sum` starts), plus the remainder's sum from −0.0.
+    ///
+    /// # Safety
+    /// `rows` are the offsets of `d`-wide rows of `block`; its first `count` are the block's.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn lane_sums(block: &[f32], d: usize, count: usize, rows: __m512i, center: Option<__m512>) -> __m512 {
+        let f = |v: __m512, c: __m512| match center {
+            Some(_) => {
+                let t = _mm512_sub_ps(v, c);
+                _mm512_mul_ps(t, t)
+            }
+            None => v,
+        };
+        let full = d / LANES * LANES;
+        let centers = center.map_or([0.0; LANES], |c| to_array(c));
+        // Lane j of partials[r] is row r's partial sum j; the rows past `count` stay 0.
+        let mut partials = [[0.0f32; LANES]; LANES];
+        let mut sums = _mm512_setzero_ps();
+        if full > 0 {
+            for (r, partial) in partials.iter_mut().enumerate().take(count) {
+                let c = _mm512_set1_ps(centers[r]);
+                let mut acc = _mm512_setzero_ps();
+                for k in (0..full).step_by(LANES) {
+                    // SAFETY: row r's elements k..k + 16 lie within its first `full`.
+                    acc = _mm512_add_ps(acc, f(unsafe { _mm512_loadu_ps(block.as_ptr().add(r * d + k)) }, c));
+                }
+                // SAFETY: a partial is 16 floats.
+                unsafe { _mm512_storeu_ps(partial.as_mut_ptr(), acc) };
+            }
+            // Partial j of every row: the column j of `partials`, 16 floats apart.
+            let column = _mm512_mullo_epi32(
+                _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+                _mm512_set1_epi32(LANES as i32),
+            );
+            sums = _mm512_set1_ps(-0.0);
+            for j in 0..LANES {
+                let at = _mm512_add_epi32(column, _mm512_set1_epi32(j as i32));
+                // SAFETY: the offsets are below 256, inside `partials`.
+                sums = _mm512_add_ps(sums, unsafe { _mm512_i32gather_ps::<4>(at, partials.as_ptr().cast()) });
+            }
+        }
+        // Without full chunks the sum of the 16 zero partials from −0.0 is +0.0: `sums` as set.
+        let mut rests = _mm512_set1_ps(-0.0);
+        let c = center.unwrap_or_else(|| _mm512_setzero_ps());
+        for k in full..d {
+            let at = _mm512_add_epi32(rows, _mm512_set1_epi32(k as i32));
+            // SAFETY: every offset is a row's start plus a column below d (the caller's `rows`).
+            rests = _mm512_add_ps(rests, f(unsafe { _mm512_i32gather_ps::<4>(at, block.as_ptr()) }, c));
+        }
+        _mm512_add_ps(sums, rests)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    fn to_array(v: __m512) -> [f32; LANES] {
+        let mut out = [0.0; LANES];
+        // SAFETY: `out` is 16 floats.
+        unsafe { _mm512_storeu_ps(out.as_mut_ptr(), v) };
+        out
+    }
 }
 
 /// a·b + c, fused into one rounding where the row pass is compiled with FMA (where it is not,
@@ -279,7 +411,45 @@ fn erf<const FMA: bool>(x: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::gelu;
+    use super::{gelu, norm_gelu_rows};
+
+    /// The AVX-512 pass against the portable one a row at a time, bit for bit: widths around the
+    /// lane count and the denoiser's, row counts around the block of 16 and the sweep, with and
+    /// without FiLM; one row is all −0.0, where the sums' starting value shows. (Without
+    /// AVX-512 there is nothing to compare.)
+    #[test]
+    fn avx512_pass_is_the_row_at_a_time_bits() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !std::arch::is_x86_feature_detected!("avx512f") {
+                eprintln!("no AVX-512F on this CPU: nothing to compare");
+                return;
+            }
+            let mut state = 0x2545_f491_u32;
+            let mut uniform = move || {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                state as f32 / u32::MAX as f32 * 6.0 - 3.0
+            };
+            for d in (1..=40).chain([47, 64, 100, 127, 128, 129, 256, 300]) {
+                for rows in [1, 2, 15, 16, 17, 33, 50, 64, 100] {
+                    let mut x: Vec<f32> = (0..rows * d).map(|_| uniform()).collect();
+                    x[..d].fill(-0.0);
+                    let params: Vec<Vec<f32>> = (0..4).map(|_| (0..d).map(|_| uniform()).collect()).collect();
+                    let norm = [&params[0][..], &params[1][..]];
+                    for film in [None, Some([&params[2][..], &params[3][..]])] {
+                        let (mut wide, mut portable) = (x.clone(), x.clone());
+                        // SAFETY: the CPU has AVX-512F (checked above).
+                        unsafe { super::norm_gelu_avx512(&mut wide, d, norm, film) };
+                        norm_gelu_rows::<true>(&mut portable, d, norm, film);
+                        let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+                        assert_eq!(bits(&wide), bits(&portable), "d {d}, {rows} rows, FiLM {}", film.is_some());
+                    }
+                }
+            }
+        }
+    }
 
     /// erf by its Taylor series in f64, accurate to about 1e-9 for |x| ≤ 4.5.
     fn erf_series(x: f64) -> f64 {

@@ -349,10 +349,7 @@ mod avx512 {
                 unsafe { _mm512_storeu_ps(partial.as_mut_ptr(), acc) };
             }
             // Partial j of every row: the column j of `partials`, 16 floats apart.
-            let column = _mm512_mullo_epi32(
-                _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
-                _mm512_set1_epi32(LANES as i32),
-            );
+            let column = _mm512_setr_epi32(0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240);
             sums = _mm512_set1_ps(-0.0);
             for j in 0..LANES {
                 let at = _mm512_add_epi32(column, _mm512_set1_epi32(j as i32));
@@ -425,13 +422,9 @@ mod tests {
                 eprintln!("no AVX-512F on this CPU: nothing to compare");
                 return;
             }
-            let mut state = 0x2545_f491_u32;
-            let mut uniform = move || {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
-                state as f32 / u32::MAX as f32 * 6.0 - 3.0
-            };
+            use rand::RngExt;
+            let mut rng = crate::rng::seeded(7);
+            let mut uniform = move || rng.random_range(-3.0f32..3.0);
             for d in (1..=40).chain([47, 64, 100, 127, 128, 129, 256, 300]) {
                 for rows in [1, 2, 15, 16, 17, 33, 50, 64, 100] {
                     let mut x: Vec<f32> = (0..rows * d).map(|_| uniform()).collect();

@@ -348,6 +348,8 @@ def flops(stage):
         return 2 * sample_macs(STATES, SAMPLES, 10)
     if stage == "q_step":
         return 2 * 2 * support_macs(BATCH, SUPPORT) + 6 * 2 * BATCH * (Q_STATE + Q_PAIR)
+    if stage == "matmul_1024":
+        return 2 * 1024**3
     if stage.startswith("policy_decision"):
         n = DECISION_EPISODES[stage]
         return 2 * (sample_macs(n, SAMPLES, 10) + 2 * support_macs(n, SAMPLES) + n * decoder_macs())
@@ -431,6 +433,11 @@ def policy_stage(episodes):
     return step
 
 
+def matmul_stage(n):
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return lambda: torch.matmul(a, b)
+
+
 STAGES = {
     "vae_step": vae_stage,
     "prior_step_b32": lambda: prior_stage(32),
@@ -440,6 +447,7 @@ STAGES = {
     "q_step": q_stage,
     "policy_decision": lambda: policy_stage(DECISION_EPISODES["policy_decision"]),
     "policy_decision_1": lambda: policy_stage(DECISION_EPISODES["policy_decision_1"]),
+    "matmul_1024": lambda: matmul_stage(1024),
 }
 
 

@@ -5,6 +5,11 @@
 #
 #   scripts/bench/peer.sh [STAGE...]      (every stage by default)
 #
+# Two rows set the stages against this machine: `matmul_1024`, one large product through each
+# side's matmul library (the best rate either reaches here), and `fma_peak` (ours only, not a
+# table row): multiply-adds in registers on every thread, this CPU's limit, against which the
+# table gives each side's share.
+#
 # Environment: THREADS (2), REPS (10 timed calls per stage and side, after WARMUP = 2 untimed
 # ones), CARGO_TARGET_DIR. Creates the peer's venv on first use (bench/peer/setup.sh). The raw
 # JSON lines go to stderr as they arrive, the table to stdout. The machine's load (uptime) is
@@ -36,7 +41,7 @@ for line in sys.stdin:
 if [ "$#" -gt 0 ]; then
     stages=("$@")
 else
-    stages=(vae_step prior_step_b32 prior_step_b128 sample_ddpm105 sample_ddim10 q_step policy_decision policy_decision_1)
+    stages=(vae_step prior_step_b32 prior_step_b128 sample_ddpm105 sample_ddim10 q_step policy_decision policy_decision_1 matmul_1024 fma_peak)
 fi
 raw="$(mktemp)"
 trap 'rm -f "$raw"' EXIT
@@ -45,7 +50,10 @@ run_peer() { "$peer_python" bench/peer/peer.py --stage "$1" --reps "$reps" --war
 load_before="$(uptime)"
 for i in "${!stages[@]}"; do
     s="${stages[$i]}"
-    if (( i % 2 == 0 )); then order=(run_ours run_peer); else order=(run_peer run_ours); fi
+    if [ "$s" = fma_peak ]; then
+        # This CPU's limit, not a stage of either side: measured once.
+        order=(run_ours)
+    elif (( i % 2 == 0 )); then order=(run_ours run_peer); else order=(run_peer run_ours); fi
     for side in "${order[@]}"; do
         "$side" "$s" | tee -a "$raw" >&2
     done

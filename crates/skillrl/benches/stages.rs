@@ -10,6 +10,8 @@
 //! | `q_step` | [`QLearner::update`], batch 128, 100 support latents, reference Q-net |
 //! | `policy_decision` | an LDCQ replanning step for 100 episodes ([`LdcqPolicy`]) |
 //! | `policy_decision_1` | the same for one episode: the latency of one decision |
+//! | `matmul_1024` | one 1024 × 1024 by 1024 × 1024 product (`nn::dense::matmul`): our products' best here |
+//! | `fma_peak` | multiply-adds in registers on every thread: this CPU's limit (ours only) |
 //!
 //! `cargo bench -p skillrl --bench stages -- [--stage NAME]... [--reps N] [--warmup N]` (every
 //! stage by default; 10 and 2). Prints one JSON line per stage: `side`, `stage`, `median_ms`,
@@ -21,6 +23,7 @@ use std::time::Instant;
 use rand::RngExt;
 use skillrl::diffusion::train::{LatentPairs, PriorObjective, PriorStageConfig};
 use skillrl::diffusion::{PriorSampling, SamplerConfig};
+use skillrl::nn::dense::Mat;
 use skillrl::nn::{self, Optimizer};
 use skillrl::policy::{LdcqPolicy, Policy, Proposal, SkillPolicyConfig};
 use skillrl::q::{QArch, QBatch, QLearner, QLearnerConfig, QNetConfig, SupportSource};
@@ -28,6 +31,8 @@ use skillrl::rng;
 use skillrl::skill::{SkillVae, SkillVaeConfig};
 use skillrl::train::{Objective, TrainConfig};
 
+#[path = "setup/peak.rs"]
+mod peak;
 #[path = "setup/prior.rs"]
 mod prior_setup;
 #[path = "setup/vae.rs"]
@@ -56,7 +61,7 @@ struct Stage {
     flops: u64,
 }
 
-const STAGES: [&str; 8] = [
+const STAGES: [&str; 10] = [
     "vae_step",
     "prior_step_b32",
     "prior_step_b128",
@@ -65,6 +70,8 @@ const STAGES: [&str; 8] = [
     "q_step",
     "policy_decision",
     "policy_decision_1",
+    "matmul_1024",
+    "fma_peak",
 ];
 
 fn build(name: &str) -> Stage {
@@ -86,6 +93,11 @@ fn build(name: &str) -> Stage {
         "q_step" => q_step(),
         "policy_decision" => policy_decision(STATES),
         "policy_decision_1" => policy_decision(1),
+        "matmul_1024" => matmul(1024),
+        "fma_peak" => Stage {
+            flops: peak::flops(rayon::current_num_threads()),
+            call: Box::new(peak::run),
+        },
         other => panic!("unknown stage `{other}`; the stages are {STAGES:?}"),
     }
 }
@@ -217,6 +229,22 @@ fn policy_decision(episodes: usize) -> Stage {
             // A fresh episode batch: its first step is a replanning step.
             policy.reset(&seeds);
             policy.act(&obs, &mut actions).expect("a valid step");
+        }),
+    }
+}
+
+/// One `n` × `n` by `n` × `n` product of random matrices through [`nn::dense::matmul`], the
+/// product that the fused GRU and the frozen passes call (the gemm crate on rayon's threads;
+/// burn's own matmul runs on one thread in this build, as burn-flex's `rayon` feature is off).
+fn matmul(n: usize) -> Stage {
+    let mut r = rng::seeded(5);
+    let mut random = || -> Vec<f32> { (0..n * n).map(|_| r.random::<f32>() - 0.5).collect() };
+    let (a, b) = (random(), random());
+    let mut c = vec![0.0f32; n * n];
+    Stage {
+        flops: 2 * (n as u64).pow(3),
+        call: Box::new(move || {
+            nn::dense::matmul(&mut c, Mat::new(&a, n, n), Mat::new(&b, n, n), false);
         }),
     }
 }

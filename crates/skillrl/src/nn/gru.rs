@@ -297,7 +297,7 @@ impl Gru {
     }
 
     /// [`forward`](Self::forward) through the fused kernel of [`gru_kernel`]: one custom op per
-    /// layer and direction, flex devices only.
+    /// layer (both directions in one), flex devices only.
     fn forward_fused(&self, x: Tensor<3>, h0: Option<Tensor<3>>) -> (Tensor<3>, Tensor<3>) {
         let [batch, time, features] = x.dims();
         let (dirs, hidden) = (self.directions(), self.hidden);
@@ -306,21 +306,30 @@ impl Gru {
             Some(h0) => h0.clone().narrow(0, row, 1).reshape([batch, hidden]),
             None => Tensor::zeros([batch, hidden], &device),
         };
-        let run = |d: &GruDirection, rows: Tensor<2>, h0: Tensor<2>, reverse: bool| {
-            gru_kernel::run_direction(rows, d.w_ih.val(), d.w_hh.val(), d.b_ih.val(), d.b_hh.val(), h0, reverse)
+        let params = |d: &GruDirection| gru_kernel::DirectionParams {
+            w_ih: d.w_ih.val(),
+            w_hh: d.w_hh.val(),
+            b_ih: d.b_ih.val(),
+            b_hh: d.b_hh.val(),
         };
         let mut rows = x.swap_dims(0, 1).reshape([time * batch, features]);
         let mut finals = Vec::with_capacity(self.layers.len() * dirs);
         for (l, layer) in self.layers.iter().enumerate() {
-            let fwd = run(&layer.fwd, rows.clone(), initial(l * dirs), false);
-            finals.push(fwd.clone().narrow(0, (time - 1) * batch, batch));
             rows = match &layer.bwd {
                 Some(bwd) => {
-                    let bwd = run(bwd, rows, initial(l * dirs + 1), true);
-                    finals.push(bwd.clone().narrow(0, 0, batch));
-                    Tensor::cat(vec![fwd, bwd], 1)
+                    let directions = [(params(&layer.fwd), initial(l * dirs)), (params(bwd), initial(l * dirs + 1))];
+                    let out = gru_kernel::run_bidirectional(rows, directions);
+                    // The forward direction ends at the last step, the reverse one at the first.
+                    finals.push(out.clone().narrow(0, (time - 1) * batch, batch).narrow(1, 0, hidden));
+                    finals.push(out.clone().narrow(0, 0, batch).narrow(1, hidden, hidden));
+                    out
                 }
-                None => fwd,
+                None => {
+                    let p = params(&layer.fwd);
+                    let out = gru_kernel::run_direction(rows, p.w_ih, p.w_hh, p.b_ih, p.b_hh, initial(l * dirs), false);
+                    finals.push(out.clone().narrow(0, (time - 1) * batch, batch));
+                    out
+                }
             };
         }
         let out = rows.reshape([time, batch, dirs * hidden]).swap_dims(0, 1);

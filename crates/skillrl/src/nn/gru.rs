@@ -325,8 +325,7 @@ impl Gru {
                     out
                 }
                 None => {
-                    let p = params(&layer.fwd);
-                    let out = gru_kernel::run_direction(rows, p.w_ih, p.w_hh, p.b_ih, p.b_hh, initial(l * dirs), false);
+                    let out = gru_kernel::run_direction(rows, params(&layer.fwd), initial(l * dirs), false);
                     finals.push(out.clone().narrow(0, (time - 1) * batch, batch));
                     out
                 }

@@ -478,19 +478,14 @@ fn forward_pair(pair: &[Dense; 2], save: bool) -> [(Vec<f32>, Option<Saved>); 2]
     [f, b]
 }
 
-/// The two directions' states `[T·B, H]` each, side by side as `[T·B, 2H]`.
-fn interleave(fwd: &[f32], bwd: &[f32], h: usize) -> Vec<f32> {
+/// The two directions' states `[T·B, H]` each, side by side as the layer's `[T·B, 2H]` output.
+fn side_by_side(fwd: &[f32], bwd: &[f32], d: Dims) -> FlexTensor {
     let mut out = Vec::with_capacity(2 * fwd.len());
-    for (f, b) in fwd.chunks_exact(h).zip(bwd.chunks_exact(h)) {
+    for (f, b) in fwd.chunks_exact(d.hidden).zip(bwd.chunks_exact(d.hidden)) {
         out.extend_from_slice(f);
         out.extend_from_slice(b);
     }
-    out
-}
-
-/// The shape of a bidirectional layer's output.
-fn pair_shape(d: Dims) -> [usize; 2] {
-    [d.time * d.batch, 2 * d.hidden]
+    flex_tensor(out, [d.time * d.batch, 2 * d.hidden])
 }
 
 impl GruKernelBackend for Flex {
@@ -503,8 +498,7 @@ impl GruKernelBackend for Flex {
     fn gru_bidirectional(p: BiGruInputs<Self>) -> FlexTensor {
         let pair = dense_pair(p.per_direction());
         let [(f, _), (b, _)] = forward_pair(&pair, false);
-        let d = pair[0].dims;
-        flex_tensor(interleave(&f, &b, d.hidden), pair_shape(d))
+        side_by_side(&f, &b, pair[0].dims)
     }
 }
 
@@ -613,7 +607,7 @@ impl<C: CheckpointStrategy> GruKernelBackend for Autodiff<Flex, C> {
         match BiGruBackward.prepare::<C>(nodes).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 let [(f, fs), (b, bs)] = forward_pair(&pair, true);
-                let out = flex_tensor(interleave(&f, &b, d.hidden), pair_shape(d));
+                let out = side_by_side(&f, &b, d);
                 let state = BiGruState {
                     inputs: pair,
                     outs: [Arc::new(f), Arc::new(b)],
@@ -623,7 +617,7 @@ impl<C: CheckpointStrategy> GruKernelBackend for Autodiff<Flex, C> {
             }
             OpsKind::UnTracked(prep) => {
                 let [(f, _), (b, _)] = forward_pair(&pair, false);
-                prep.finish(flex_tensor(interleave(&f, &b, d.hidden), pair_shape(d)))
+                prep.finish(side_by_side(&f, &b, d))
             }
         }
     }
@@ -653,7 +647,7 @@ impl<C: CheckpointStrategy> GruKernelBackend for Autodiff<Flex, C> {
     }
 }
 
-/// The weights and biases of one direction, for [`run_bidirectional`].
+/// The weights and biases of one direction, for [`run_direction`] and [`run_bidirectional`].
 pub struct DirectionParams {
     /// `[in, 3H]`.
     pub w_ih: Tensor<2>,
@@ -689,21 +683,13 @@ pub fn run_bidirectional(x: Tensor<2>, [fwd, bwd]: [(DirectionParams, Tensor<2>)
 
 /// One direction through the fused kernel: `x` `[T·B, in]` time-major, `h0` `[B, H]`; returns
 /// every step's state `[T·B, H]` in time order. Gradients flow to every tracked operand.
-pub fn run_direction(
-    x: Tensor<2>,
-    w_ih: Tensor<2>,
-    w_hh: Tensor<2>,
-    b_ih: Tensor<1>,
-    b_hh: Tensor<1>,
-    h0: Tensor<2>,
-    reverse: bool,
-) -> Tensor<2> {
+pub fn run_direction(x: Tensor<2>, params: DirectionParams, h0: Tensor<2>, reverse: bool) -> Tensor<2> {
     let inputs = GruInputs {
         x: x.into_dispatch(),
-        w_ih: w_ih.into_dispatch(),
-        w_hh: w_hh.into_dispatch(),
-        b_ih: b_ih.into_dispatch(),
-        b_hh: b_hh.into_dispatch(),
+        w_ih: params.w_ih.into_dispatch(),
+        w_hh: params.w_hh.into_dispatch(),
+        b_ih: params.b_ih.into_dispatch(),
+        b_hh: params.b_hh.into_dispatch(),
         h0: h0.into_dispatch(),
     };
     Tensor::from_dispatch(<Dispatch as GruKernelBackend>::gru_direction(inputs, reverse))

@@ -108,8 +108,38 @@ fn rows_per_task(width: usize) -> usize {
     (16_384 / width.max(1)).max(1)
 }
 
+/// σ(x) = 1 / (1 + e^−x), with the gate pass's [`exp`].
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + exp(-x))
+}
+
+/// e^x within one ulp (0.99 at worst on a 10⁻⁴ grid of [−87, 88], tested), written without
+/// branches or calls so that the gate loop vectorises: libm's `expf` is a call per element, and
+/// with the scalar loop around it took over a third of the forward pass. Arguments are clamped to
+/// [−87, 88], where 2^n stays a normal float, so a sigmoid saturates at 6·10⁻³⁹ instead of 0,
+/// far below any difference a GRU state can show. NaN stays NaN.
+///
+/// Cody–Waite reduction x = n·ln 2 + r, |r| ≤ ln 2 / 2, then Cephes' polynomial for e^r and the
+/// exponent bits of 2^n. Plain multiplies and adds (no FMA): every build, vectorised or not,
+/// computes the same bits.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    // Rounds to the nearest integer by adding 1.5·2²³, which leaves n in the low mantissa bits.
+    const SHIFTER: f32 = 12_582_912.0;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.0, 88.0);
+    let t = x * std::f32::consts::LOG2_E + SHIFTER;
+    let n = t - SHIFTER;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.987_569_1e-4;
+    for c in [1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+        p = p * r + c;
+    }
+    let e_r = p * r * r + r + 1.0;
+    let bits = t.to_bits().wrapping_sub(SHIFTER.to_bits()).wrapping_add(127) << 23;
+    e_r * f32::from_bits(bits)
 }
 
 /// The time step processed `i`-th: `i`, or `T − 1 − i` for the reverse direction.
@@ -122,9 +152,9 @@ fn step(i: usize, time: usize, reverse: bool) -> usize {
 pub fn forward(d: Dims, op: Operands, reverse: bool, save: bool) -> (Vec<f32>, Option<Saved>) {
     let (time, batch, input, h) = (d.time, d.batch, d.input, d.hidden);
     let rows = time * batch;
-    // Input projections of every step at once, bias first.
-    let mut gi: Vec<f32> = op.b_ih.iter().copied().cycle().take(rows * 3 * h).collect();
-    matmul(&mut gi, Mat::new(op.x, rows, input), Mat::new(op.w_ih, input, 3 * h), true);
+    // Input projections of every step at once; the gate pass adds their bias.
+    let mut gi = vec![0.0f32; rows * 3 * h];
+    matmul(&mut gi, Mat::new(op.x, rows, input), Mat::new(op.w_ih, input, 3 * h), false);
 
     let mut out = vec![0.0f32; rows * h];
     let mut saved = if save { vec![0.0f32; rows * 4 * h] } else { Vec::new() };
@@ -149,9 +179,9 @@ pub fn forward(d: Dims, op: Operands, reverse: bool, save: bool) -> (Vec<f32>, O
             let saved_t = &mut saved[block.start * 4 * h..block.end * 4 * h];
             rows_of_step
                 .zip(saved_t.par_chunks_mut(task * 4 * h))
-                .for_each(|((((o, gi), gh), hp), sv)| gates_forward(h, o, gi, gh, hp, Some(sv)));
+                .for_each(|((((o, gi), gh), hp), sv)| gates_forward(op.b_ih, o, gi, gh, hp, Some(sv)));
         } else {
-            rows_of_step.for_each(|(((o, gi), gh), hp)| gates_forward(h, o, gi, gh, hp, None));
+            rows_of_step.for_each(|(((o, gi), gh), hp)| gates_forward(op.b_ih, o, gi, gh, hp, None));
         }
         h_prev.copy_from_slice(out_t);
     }
@@ -159,29 +189,72 @@ pub fn forward(d: Dims, op: Operands, reverse: bool, save: bool) -> (Vec<f32>, O
 }
 
 /// One step's gate arithmetic for a block of batch rows: `out = n + z·(h_prev − n)` from the
-/// input (`gi`) and hidden (`gh`) projections, `[rows, 3H]` each; `saved` `[rows, 4H]` receives
-/// r, z, n and the hidden candidate term.
-fn gates_forward(h: usize, out: &mut [f32], gi: &[f32], gh: &[f32], h_prev: &[f32], mut saved: Option<&mut [f32]>) {
+/// input (`gi`, without its bias `b_ih`) and hidden (`gh`) projections, `[rows, 3H]` each;
+/// `saved` `[rows, 4H]` receives r, z, n and the hidden candidate term.
+fn gates_forward(b_ih: &[f32], out: &mut [f32], gi: &[f32], gh: &[f32], h_prev: &[f32], saved: Option<&mut [f32]>) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, the only feature the copy is compiled for.
+            return unsafe { gates_forward_avx512(b_ih, out, gi, gh, h_prev, saved) };
+        }
+    }
+    gates_forward_rows(b_ih, out, gi, gh, h_prev, saved);
+}
+
+/// [`gates_forward_rows`] compiled for AVX-512, where its loop runs 16 lanes at a time. The
+/// arithmetic is the same elementwise IEEE operations, so the bits are the same as without.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gates_forward_avx512(b_ih: &[f32], out: &mut [f32], gi: &[f32], gh: &[f32], h_prev: &[f32], saved: Option<&mut [f32]>) {
+    gates_forward_rows(b_ih, out, gi, gh, h_prev, saved);
+}
+
+#[inline(always)]
+fn gates_forward_rows(b_ih: &[f32], out: &mut [f32], gi: &[f32], gh: &[f32], h_prev: &[f32], mut saved: Option<&mut [f32]>) {
+    let h = b_ih.len() / 3;
+    let bias = thirds(b_ih, h);
     for b in 0..out.len() / h {
-        let (gi, gh) = (&gi[b * 3 * h..(b + 1) * 3 * h], &gh[b * 3 * h..(b + 1) * 3 * h]);
+        let gi = thirds(&gi[b * 3 * h..(b + 1) * 3 * h], h);
+        let gh = thirds(&gh[b * 3 * h..(b + 1) * 3 * h], h);
         let (o, hp) = (&mut out[b * h..(b + 1) * h], &h_prev[b * h..(b + 1) * h]);
-        // This row's saved block, sliced once per row rather than once per element.
-        let mut sv = saved.as_deref_mut().map(|s| &mut s[b * 4 * h..(b + 1) * 4 * h]);
-        for j in 0..h {
-            let r = sigmoid(gi[j] + gh[j]);
-            let z = sigmoid(gi[h + j] + gh[h + j]);
-            let ghn = gh[2 * h + j];
-            // tanh(a) = 2σ(2a) − 1: one exp, and exact in both tails.
-            let n = 2.0 * sigmoid(2.0 * (gi[2 * h + j] + r * ghn)) - 1.0;
-            o[j] = n + z * (hp[j] - n);
-            if let Some(s) = sv.as_deref_mut() {
-                s[j] = r;
-                s[h + j] = z;
-                s[2 * h + j] = n;
-                s[3 * h + j] = ghn;
+        match saved.as_deref_mut() {
+            Some(s) => {
+                let (s_r, rest) = s[b * 4 * h..(b + 1) * 4 * h].split_at_mut(h);
+                let (s_z, rest) = rest.split_at_mut(h);
+                let (s_n, s_ghn) = rest.split_at_mut(h);
+                for j in 0..h {
+                    let [r, z, n] = gate(j, gi, bias, gh);
+                    (s_r[j], s_z[j], s_n[j], s_ghn[j]) = (r, z, n, gh[2][j]);
+                    o[j] = n + z * (hp[j] - n);
+                }
+            }
+            None => {
+                for j in 0..h {
+                    let [_, z, n] = gate(j, gi, bias, gh);
+                    o[j] = n + z * (hp[j] - n);
+                }
             }
         }
     }
+}
+
+/// The r, z and n gates of hidden unit `j`.
+#[inline(always)]
+fn gate(j: usize, gi: [&[f32]; 3], bias: [&[f32]; 3], gh: [&[f32]; 3]) -> [f32; 3] {
+    let r = sigmoid((gi[0][j] + bias[0][j]) + gh[0][j]);
+    let z = sigmoid((gi[1][j] + bias[1][j]) + gh[1][j]);
+    // tanh(a) = 2σ(2a) − 1: one exp, and exact in both tails.
+    let n = 2.0 * sigmoid(2.0 * ((gi[2][j] + bias[2][j]) + r * gh[2][j])) - 1.0;
+    [r, z, n]
+}
+
+/// `v` (3·`h` long) as its r, z and n thirds.
+#[inline(always)]
+fn thirds(v: &[f32], h: usize) -> [&[f32]; 3] {
+    let (r, zn) = v.split_at(h);
+    let (z, n) = zn.split_at(h);
+    [r, z, &n[..h]]
 }
 
 /// Gradients of a loss L with respect to every operand, given `dout` = ∂L/∂out `[T·B, H]`
@@ -693,4 +766,58 @@ pub fn run_direction(x: Tensor<2>, params: DirectionParams, h0: Tensor<2>, rever
         h0: h0.into_dispatch(),
     };
     Tensor::from_dispatch(<Dispatch as GruKernelBackend>::gru_direction(inputs, reverse))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Units in the last place between `got` and the correctly rounded `want`.
+    fn ulps(got: f32, want: f64) -> f64 {
+        let want32 = want as f32;
+        let ulp = (f32::from_bits(want32.to_bits() + 1) - want32) as f64;
+        (got as f64 - want).abs() / ulp
+    }
+
+    #[test]
+    fn exp_is_within_one_ulp_of_f64_and_saturates_cleanly() {
+        let mut worst = 0.0f64;
+        for i in 0..=1_750_000 {
+            let x = -87.0 + i as f32 * 1e-4;
+            worst = worst.max(ulps(exp(x), (x as f64).exp()));
+        }
+        assert!(worst < 1.0, "worst error {worst} ulp on [−87, 88]");
+        // Beyond the clamp: finite, and a sigmoid is 0 or 1 to every digit a state can hold.
+        assert_eq!(exp(1e6), exp(88.0));
+        assert!(exp(88.0).is_finite() && exp(-1e6) > 0.0);
+        assert_eq!(sigmoid(1e6), 1.0);
+        assert!(sigmoid(-1e6) < 1e-37);
+        assert_eq!(2.0 * sigmoid(2.0 * -1e6) - 1.0, -1.0);
+        assert!(exp(f32::NAN).is_nan() && sigmoid(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn vectorised_gate_pass_has_the_portable_bits() {
+        let (rows, h) = (5, 37);
+        let values = |len: usize, salt: f32| -> Vec<f32> { (0..len).map(|i| 4.0 * ((i as f32 + salt) * 0.618_034).sin()).collect() };
+        let (b_ih, gi, gh, hp) = (
+            values(3 * h, 0.5),
+            values(rows * 3 * h, 1.5),
+            values(rows * 3 * h, 2.5),
+            values(rows * h, 3.5),
+        );
+        let (mut out, mut saved) = (vec![0.0; rows * h], vec![0.0; rows * 4 * h]);
+        gates_forward(&b_ih, &mut out, &gi, &gh, &hp, Some(&mut saved));
+        let (mut out_ref, mut saved_ref) = (vec![0.0; rows * h], vec![0.0; rows * 4 * h]);
+        gates_forward_rows(&b_ih, &mut out_ref, &gi, &gh, &hp, Some(&mut saved_ref));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&out), bits(&out_ref));
+        assert_eq!(bits(&saved), bits(&saved_ref));
+        // And the pass computes the GRU's gates: unit 0 of row 0 by hand, in f64.
+        let s = |x: f64| 1.0 / (1.0 + (-x).exp());
+        let (r, z) = (s((gi[0] + b_ih[0] + gh[0]) as f64), s((gi[h] + b_ih[h] + gh[h]) as f64));
+        let n = ((gi[2 * h] + b_ih[2 * h]) as f64 + r * gh[2 * h] as f64).tanh();
+        let want = n + z * (hp[0] as f64 - n);
+        assert!((out[0] as f64 - want).abs() < 1e-6, "{} against {want}", out[0]);
+    }
 }

@@ -71,6 +71,17 @@ pub fn device() -> Device {
     base.autodiff()
 }
 
+/// `x` `[..., F]` as the `[rows, F]` matrix of its rows.
+///
+/// Before a network that treats every row alike (a per-step decoder over `[B, H, F]`): burn runs
+/// a rank-3 Linear as B products of H rows when that tiles better on a GPU. On flex that packs
+/// the weight B times, and the backward pass computes B weight gradients `[B, in, out]` and sums
+/// them afterwards; one product of B·H rows does neither (the VAE step took 10–20% less).
+pub fn rows<const D: usize>(x: Tensor<D>) -> Tensor<2> {
+    let dims = x.dims();
+    x.reshape([dims[..D - 1].iter().product(), dims[D - 1]])
+}
+
 /// A float tensor of shape `shape` holding `data` (row-major), on `device`.
 ///
 /// # Panics

@@ -158,7 +158,10 @@ impl<H: Module> Encoder<H> {
 
     /// The pooled GRU features of states `[B, H, S]` and actions `[B, H, A]`: `[B, width]`.
     fn pooled(&self, states: Tensor<3>, actions: Tensor<3>) -> Tensor<2> {
-        let embedded = activation::relu(self.embed.forward(states));
+        let [b, h, _] = states.dims();
+        let embedded = activation::relu(self.embed.forward(nn::rows(states)));
+        let width = embedded.dims()[1];
+        let embedded = embedded.reshape([b, h, width]);
         let (outputs, hidden) = self.gru.forward(Tensor::cat(vec![embedded, actions], 2), None);
         match self.pooling {
             Pooling::LastStep => {
@@ -229,13 +232,20 @@ impl PolicyDecoder {
     /// log π(a | s, z) summed over action dimensions, for `[..., S]`, `[..., A]`, `[..., Z]`: `[..., 1]`.
     /// Teacher-forced: block i conditions on the data's a^{<i}.
     pub fn log_prob<const D: usize>(&self, states: Tensor<D>, actions: Tensor<D>, z: Tensor<D>) -> Tensor<D> {
+        let mut dims = states.dims();
+        dims[D - 1] = 1;
+        self.log_prob_rows(nn::rows(states), nn::rows(actions), nn::rows(z)).reshape(dims)
+    }
+
+    /// [`log_prob`](Self::log_prob) of `[N, ·]` rows, every row one step.
+    fn log_prob_rows(&self, states: Tensor<2>, actions: Tensor<2>, z: Tensor<2>) -> Tensor<2> {
         if self.kind == DecoderKind::Mlp {
-            return self.blocks[0].forward(Tensor::cat(vec![states, z], D - 1)).log_prob(actions);
+            return self.blocks[0].forward(Tensor::cat(vec![states, z], 1)).log_prob(actions);
         }
         (0..self.blocks.len())
             .map(|i| {
                 self.dimension(i, states.clone(), actions.clone(), z.clone())
-                    .log_prob(actions.clone().narrow(D - 1, i, 1))
+                    .log_prob(actions.clone().narrow(1, i, 1))
             })
             .reduce(|a, b| a + b)
             .expect("at least one action dimension")

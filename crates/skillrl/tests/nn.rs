@@ -616,3 +616,34 @@ fn fused_norm_gelu_equals_the_composed_ops() {
         }
     }
 }
+
+/// Our GELU op (flex, with autodiff) against burn's `gelu`, which calls libm's erf: values and
+/// the gradient of a weighted sum, on a grid through both tails and on a tensor large enough to
+/// run on the pool. The derivative Φ(x) + x·φ(x) is also checked by hand at 0 and 1.
+#[test]
+fn gelu_op_matches_burns_values_and_gradients() {
+    use skillrl::nn::{activation, gelu};
+    let dev = device();
+    let grid: Vec<f32> = (-1200..=1200).map(|i| i as f32 * 0.01).collect();
+    let mut rng = skillrl::rng::seeded(5);
+    let big = to_vec(standard_normal::<1>(&mut rng, [70_001], &dev).mul_scalar(3.0));
+    for xs in [grid, big] {
+        let n = xs.len();
+        let weights: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.618).sin()).collect();
+        let run = |f: fn(Tensor<1>) -> Tensor<1>| {
+            let x = tensor_from(&xs, [n], &dev).require_grad();
+            let y = f(x.clone());
+            let grads = (y.clone() * tensor_from(&weights, [n], &dev)).sum().backward();
+            (to_vec(y), to_vec(x.grad(&grads).expect("x is tracked")))
+        };
+        let (y, dx) = run(gelu);
+        let (y_ref, dx_ref) = run(activation::gelu);
+        let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(worst(&y, &y_ref) < 2e-6, "{n} values: GELU off by {}", worst(&y, &y_ref));
+        assert!(worst(&dx, &dx_ref) < 4e-6, "{n} values: gradient off by {}", worst(&dx, &dx_ref));
+    }
+    // GELU′(0) = 1/2; GELU′(1) = Φ(1) + φ(1) = 0.841345 + 0.241971.
+    let x = tensor_from(&[0.0, 1.0], [2], &dev).require_grad();
+    let grads = gelu(x.clone()).sum().backward();
+    assert_close(&to_vec(x.grad(&grads).unwrap()), &[0.5, 1.083_315], 2e-6);
+}

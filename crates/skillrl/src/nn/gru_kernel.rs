@@ -124,7 +124,7 @@ fn sigmoid(x: f32) -> f32 {
 /// exponent bits of 2^n. Plain multiplies and adds (no FMA): every build, vectorised or not,
 /// computes the same bits.
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     // Rounds to the nearest integer by adding 1.5·2²³, which leaves n in the low mantissa bits.
     const SHIFTER: f32 = 12_582_912.0;
     const LN2_HI: f32 = 0.693_359_4;

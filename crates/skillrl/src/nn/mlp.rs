@@ -25,7 +25,7 @@ impl Activation {
     pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
         match self {
             Activation::Relu => activation::relu(x),
-            Activation::Gelu => activation::gelu(x),
+            Activation::Gelu => super::gelu(x),
             Activation::Silu => activation::silu(x),
             Activation::Tanh => activation::tanh(x),
         }

@@ -12,9 +12,10 @@
 //! of rows at a time, while they are in L1.
 //!
 //! Sampling (decisions, support sets, figures) and the Q targets run off autodiff, so the fused
-//! pass has no backward: [`norm_gelu`] uses it only for tensors on flex without autodiff, and
-//! everything else (training, other backends) takes the composed ops, which the tests compare it
-//! with.
+//! pass has no backward: [`norm_gelu`] uses it only for tensors on flex without autodiff.
+//! Training takes burn's LayerNorm and FiLM broadcasts followed by [`super::gelu`] (on flex our
+//! own differentiable sweep, with this module's erf); other backends take burn's ops throughout
+//! ([`composed`], which the tests compare both paths with).
 
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
@@ -41,7 +42,7 @@ const ROWS_PER_TASK: usize = 64;
 /// denoiser's broadcast. Without `film`, GELU(LN(x)).
 pub fn norm_gelu<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&Tensor<3>, &Tensor<3>)>) -> Tensor<D> {
     if !runs_on_flex_without_autodiff(&x.device()) {
-        return composed(x, norm, film);
+        return normed(x, norm, film, super::gelu);
     }
     let dims = x.dims();
     let d = dims[D - 1];
@@ -65,18 +66,29 @@ pub fn norm_gelu<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&
     out.reshape(dims)
 }
 
-/// The composed ops [`norm_gelu`] stands for.
+/// The composed burn ops [`norm_gelu`] stands for (the tests' reference).
 pub fn composed<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&Tensor<3>, &Tensor<3>)>) -> Tensor<D> {
+    normed(x, norm, film, activation::gelu)
+}
+
+/// `gelu`(LN(x)·scale + shift) from burn's LayerNorm and broadcasts: the training path, with
+/// [`super::gelu`] (differentiable, and on flex our own sweep).
+fn normed<const D: usize>(
+    x: Tensor<D>,
+    norm: &LayerNorm,
+    film: Option<(&Tensor<3>, &Tensor<3>)>,
+    gelu: fn(Tensor<3>) -> Tensor<3>,
+) -> Tensor<D> {
     let h = norm.forward(x);
-    match film {
-        None => activation::gelu(h),
+    let dims = h.dims();
+    let h3 = match film {
+        None => h.reshape([1, -1, dims[D - 1] as i32]),
         Some((scale, shift)) => {
-            let dims = h.dims();
             let [k, _, d] = scale.dims();
-            let h3 = h.reshape([k as i32, -1, d as i32]);
-            activation::gelu(h3 * scale.clone() + shift.clone()).reshape(dims)
+            h.reshape([k as i32, -1, d as i32]) * scale.clone() + shift.clone()
         }
-    }
+    };
+    gelu(h3).reshape(dims)
 }
 
 /// The operands of [`NormGeluBackend::norm_gelu`]: `x` `[R, d]`; `gamma`, `beta` `[d]`;
@@ -386,7 +398,7 @@ fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
 
 /// GELU(u) = u·Φ(u) with the erf below.
 #[inline(always)]
-fn gelu<const FMA: bool>(u: f32) -> f32 {
+pub(crate) fn gelu<const FMA: bool>(u: f32) -> f32 {
     0.5 * u * (1.0 + erf::<FMA>(u * std::f32::consts::FRAC_1_SQRT_2))
 }
 
@@ -397,7 +409,7 @@ fn gelu<const FMA: bool>(u: f32) -> f32 {
 /// exp, so it costs half the instructions, and the pass at the denoiser's width 128 took 25% less
 /// time. Large x overflow the power to ∞, which gives exactly 1.
 #[inline(always)]
-fn erf<const FMA: bool>(x: f32) -> f32 {
+pub(crate) fn erf<const FMA: bool>(x: f32) -> f32 {
     /// a₆ … a₁, Horner's order.
     const A: [f32; 6] = [4.306_38e-5, 2.765_672e-4, 1.520_143e-4, 9.270_527e-3, 4.228_201e-2, 7.052_307_6e-2];
     let ax = x.abs();

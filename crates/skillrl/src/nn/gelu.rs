@@ -20,9 +20,8 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
+use super::fastmath::{erf, exp, gelu as gelu_of};
 use super::flex::{dense, runs_on_flex, slice, tensor as flex_tensor};
-use super::gru_kernel::exp;
-use super::norm_gelu::{erf, gelu as gelu_of};
 
 /// Elements per rayon task; smaller tensors are computed on the calling thread (about what
 /// the pool's hand-off costs, as in [`super::norm_gelu`]).

@@ -36,6 +36,7 @@ use rayon::prelude::*;
 use std::sync::Arc;
 
 use super::dense::{Mat, matmul};
+use super::fastmath::exp;
 use super::flex::{dense, slice, tensor as flex_tensor};
 
 /// Sizes of one direction's problem.
@@ -108,38 +109,10 @@ fn rows_per_task(width: usize) -> usize {
     (16_384 / width.max(1)).max(1)
 }
 
-/// σ(x) = 1 / (1 + e^−x), with the gate pass's [`exp`].
+/// σ(x) = 1 / (1 + e^−x), with the vectorisable [`exp`].
 #[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
-}
-
-/// e^x within one ulp (0.99 at worst on a 10⁻⁴ grid of [−87, 88], tested), written without
-/// branches or calls so that the gate loop vectorises: libm's `expf` is a call per element, and
-/// with the scalar loop around it took over a third of the forward pass. Arguments are clamped to
-/// [−87, 88], where 2^n stays a normal float, so a sigmoid saturates at 6·10⁻³⁹ instead of 0,
-/// far below any difference a GRU state can show. NaN stays NaN.
-///
-/// Cody–Waite reduction x = n·ln 2 + r, |r| ≤ ln 2 / 2, then Cephes' polynomial for e^r and the
-/// exponent bits of 2^n. Plain multiplies and adds (no FMA): every build, vectorised or not,
-/// computes the same bits.
-#[inline(always)]
-pub(crate) fn exp(x: f32) -> f32 {
-    // Rounds to the nearest integer by adding 1.5·2²³, which leaves n in the low mantissa bits.
-    const SHIFTER: f32 = 12_582_912.0;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.clamp(-87.0, 88.0);
-    let t = x * std::f32::consts::LOG2_E + SHIFTER;
-    let n = t - SHIFTER;
-    let r = x - n * LN2_HI - n * LN2_LO;
-    let mut p = 1.987_569_1e-4;
-    for c in [1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
-        p = p * r + c;
-    }
-    let e_r = p * r * r + r + 1.0;
-    let bits = t.to_bits().wrapping_sub(SHIFTER.to_bits()).wrapping_add(127) << 23;
-    e_r * f32::from_bits(bits)
 }
 
 /// The time step processed `i`-th: `i`, or `T − 1 − i` for the reverse direction.
@@ -772,28 +745,13 @@ pub fn run_direction(x: Tensor<2>, params: DirectionParams, h0: Tensor<2>, rever
 mod tests {
     use super::*;
 
-    /// Units in the last place between `got` and the correctly rounded `want`.
-    fn ulps(got: f32, want: f64) -> f64 {
-        let want32 = want as f32;
-        let ulp = (f32::from_bits(want32.to_bits() + 1) - want32) as f64;
-        (got as f64 - want).abs() / ulp
-    }
-
     #[test]
-    fn exp_is_within_one_ulp_of_f64_and_saturates_cleanly() {
-        let mut worst = 0.0f64;
-        for i in 0..=1_750_000 {
-            let x = -87.0 + i as f32 * 1e-4;
-            worst = worst.max(ulps(exp(x), (x as f64).exp()));
-        }
-        assert!(worst < 1.0, "worst error {worst} ulp on [−87, 88]");
-        // Beyond the clamp: finite, and a sigmoid is 0 or 1 to every digit a state can hold.
-        assert_eq!(exp(1e6), exp(88.0));
-        assert!(exp(88.0).is_finite() && exp(-1e6) > 0.0);
+    fn sigmoid_saturates_cleanly() {
+        // 0 or 1 to every digit a GRU state can hold, tanh = 2σ(2a) − 1 exactly −1, NaN kept.
         assert_eq!(sigmoid(1e6), 1.0);
         assert!(sigmoid(-1e6) < 1e-37);
         assert_eq!(2.0 * sigmoid(2.0 * -1e6) - 1.0, -1.0);
-        assert!(exp(f32::NAN).is_nan() && sigmoid(f32::NAN).is_nan());
+        assert!(sigmoid(f32::NAN).is_nan());
     }
 
     #[test]

@@ -10,10 +10,11 @@
 //!
 //! Where profiles showed flex's composed kernels far from this CPU's speed, our own operations
 //! replace them, registered through burn's backend-extension mechanism: a whole GRU direction
-//! with a hand-written backward pass ([`gru_kernel`]), and the inference-only LayerNorm–GELU pass
-//! ([`norm_gelu`]). They run wherever the device is flex ([`flex::runs_on_flex`]); other backends
-//! keep burn's ops, and the tests check ours against them. For whole-network inference passes on
-//! the host, [`frozen`] copies trained layers into plain arrays.
+//! with a hand-written backward pass ([`gru_kernel`]), GELU with its backward pass ([`mod@gelu`]),
+//! and the inference-only LayerNorm–GELU pass ([`mod@norm_gelu`]); their elementwise functions
+//! (exp, erf) are [`fastmath`]'s. They run wherever the device is flex ([`flex::runs_on_flex`]);
+//! other backends keep burn's ops, and the tests check ours against them. For whole-network
+//! inference passes on the host, [`frozen`] copies trained layers into plain arrays.
 //!
 //! # Determinism
 //!
@@ -29,6 +30,7 @@
 pub mod checkpoint;
 pub mod dense;
 pub mod embed;
+pub mod fastmath;
 pub mod flex;
 pub mod frozen;
 pub mod gaussian;

@@ -8,8 +8,8 @@
 //! FiLM terms, GELU), each allocating its output and sweeping it again; flex's GELU calls libm's
 //! `erff` per element, which profiles of DDIM sampling put at a quarter of the time. Here each row
 //! gets its moments, is normalised and gets both affine maps, and then a GELU whose erf is
-//! Abramowitz & Stegun 7.1.28 (GELU within 1e-6 of the exact function, see [`erf`]) sweeps a few KiB
-//! of rows at a time, while they are in L1.
+//! Abramowitz & Stegun 7.1.28 (GELU within 1e-6 of the exact function, see
+//! [`super::fastmath::erf`]) sweeps a few KiB of rows at a time, while they are in L1.
 //!
 //! Sampling (decisions, support sets, figures) and the Q targets run off autodiff, so the fused
 //! pass has no backward: [`norm_gelu`] uses it only for tensors on flex without autodiff.
@@ -24,6 +24,7 @@ use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
 use super::LayerNorm;
+use super::fastmath::{gelu, madd};
 use super::flex::{dense, runs_on_flex_without_autodiff, slice, tensor as flex_tensor};
 
 /// burn's LayerNorm ε (`LayerNormConfig`'s default, which every norm in skillrl uses).
@@ -389,38 +390,9 @@ mod avx512 {
     }
 }
 
-/// a·b + c, fused into one rounding where the row pass is compiled with FMA (where it is not,
-/// `mul_add` would be a libm call).
-#[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA { a.mul_add(b, c) } else { a * b + c }
-}
-
-/// GELU(u) = u·Φ(u) with the erf below.
-#[inline(always)]
-pub(crate) fn gelu<const FMA: bool>(u: f32) -> f32 {
-    0.5 * u * (1.0 + erf::<FMA>(u * std::f32::consts::FRAC_1_SQRT_2))
-}
-
-/// erf by Abramowitz & Stegun 7.1.28: erf x = 1 − (1 + a₁x + … + a₆x⁶)⁻¹⁶ for x ≥ 0, |error|
-/// ≤ 3e-7 in exact arithmetic. In f32 the 16th power takes 16 roundings' worth of error, up to
-/// 1.9e-6 in erf near 0, where GELU multiplies it by u ≈ 0: GELU's own error stays below 9e-7,
-/// against 4.7e-7 with 7.1.26's e^(−x²) form (both measured on a grid of f32 inputs). It has no
-/// exp, so it costs half the instructions, and the pass at the denoiser's width 128 took 25% less
-/// time. Large x overflow the power to ∞, which gives exactly 1.
-#[inline(always)]
-pub(crate) fn erf<const FMA: bool>(x: f32) -> f32 {
-    /// a₆ … a₁, Horner's order.
-    const A: [f32; 6] = [4.306_38e-5, 2.765_672e-4, 1.520_143e-4, 9.270_527e-3, 4.228_201e-2, 7.052_307_6e-2];
-    let ax = x.abs();
-    let p = madd::<FMA>(A[1..].iter().fold(A[0], |p, &a| madd::<FMA>(p, ax, a)), ax, 1.0);
-    let p16 = (0..4).fold(p, |power, _| power * power);
-    (1.0 - 1.0 / p16).copysign(x)
-}
-
 #[cfg(test)]
 mod tests {
-    use super::{gelu, norm_gelu_rows};
+    use super::norm_gelu_rows;
 
     /// The AVX-512 pass against the portable one a row at a time, bit for bit: widths around the
     /// lane count and the denoiser's, row counts around the block of 16 and the sweep, with and
@@ -454,38 +426,5 @@ mod tests {
                 }
             }
         }
-    }
-
-    /// erf by its Taylor series in f64, accurate to about 1e-9 for |x| ≤ 4.5.
-    fn erf_series(x: f64) -> f64 {
-        let (mut term, mut sum) = (x, x);
-        for n in 1..120 {
-            term *= -x * x / n as f64;
-            sum += term / (2 * n + 1) as f64;
-        }
-        sum * 2.0 / std::f64::consts::PI.sqrt()
-    }
-
-    /// GELU against u·Φ(u) in f64 on a fine grid of [-6, 6], with and without FMA; beyond, it is
-    /// u or 0 (erf(6/√2) is 1 − 2e-9, so there the f64 reference is u or 0 as well, to f32).
-    #[test]
-    fn gelu_matches_the_exact_function_to_f32_precision() {
-        fn check<const FMA: bool>() {
-            let worst = (-60_000..=60_000)
-                .map(|i| i as f32 * 1e-4)
-                .map(|u| {
-                    let exact = 0.5 * f64::from(u) * (1.0 + erf_series(f64::from(u) / std::f64::consts::SQRT_2));
-                    (f64::from(gelu::<FMA>(u)) - exact).abs()
-                })
-                .fold(0.0, f64::max);
-            assert!(worst < 1.2e-6, "FMA {FMA}: absolute error {worst}");
-            for u in [6.5f32, 40.0, 1e4, f32::MAX] {
-                assert_eq!(gelu::<FMA>(u), u, "FMA {FMA}: GELU({u})");
-                assert_eq!(gelu::<FMA>(-u), 0.0, "FMA {FMA}: GELU({})", -u);
-            }
-            assert!(gelu::<FMA>(f32::NAN).is_nan());
-        }
-        check::<false>();
-        check::<true>();
     }
 }

@@ -5,8 +5,8 @@
 //! flex's GELU and its backward call libm's `erff` per element (the backward `expf` as well):
 //! a quarter of a diffusion-prior training step's profile (batch 128), on one thread. Here both
 //! directions are one vectorised sweep, split over the rayon pool when large, with
-//! [`super::norm_gelu`]'s erf (GELU within 1.2e-6 of the exact function) and
-//! [`super::gru_kernel`]'s exp for the density in the derivative.
+//! [`super::fastmath`]'s erf (GELU within 1.2e-6 of the exact function; the inference pass
+//! [`super::norm_gelu`] uses it too) and its exp for the density in the derivative.
 //!
 //! Off flex, [`gelu`] is burn's; the tests compare the two, values and gradients.
 

@@ -14,7 +14,7 @@
 //! Sampling (decisions, support sets, figures) and the Q targets run off autodiff, so the fused
 //! pass has no backward: [`norm_gelu`] uses it only for tensors on flex without autodiff.
 //! Training takes burn's LayerNorm and FiLM broadcasts followed by [`super::gelu`] (on flex our
-//! own differentiable sweep, with this module's erf); other backends take burn's ops throughout
+//! own differentiable sweep, with the same erf); other backends take burn's ops throughout
 //! ([`composed`], which the tests compare both paths with).
 
 use burn::backend::flex::FlexTensor;
@@ -72,8 +72,8 @@ pub fn composed<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&T
     normed(x, norm, film, activation::gelu)
 }
 
-/// `gelu`(LN(x)·scale + shift) from burn's LayerNorm and broadcasts: the training path, with
-/// [`super::gelu`] (differentiable, and on flex our own sweep).
+/// `gelu`(LN(x)·scale + shift) from burn's LayerNorm and broadcasts: the training path with
+/// [`super::gelu`] (differentiable, on flex our own sweep), the tests' reference with burn's.
 fn normed<const D: usize>(
     x: Tensor<D>,
     norm: &LayerNorm,

@@ -130,8 +130,9 @@ struct RunArgs {
 /// What `skillrl run` trains on and with, shared by the commands that make runs.
 #[derive(Args)]
 struct RunSource {
-    /// A shipped preset: `default` (the reference's settings), `cpu` (about an hour on 2 cores) or
-    /// `quick` (minutes) [default: default, unless --config is given alone].
+    /// A shipped preset: `default` (the reference's architecture and per-step settings; for LDCQ
+    /// on maze2d-large about 4.5 hours on 2 cores), `cpu` (about 10 minutes there) or `quick` (minutes)
+    /// [default: default, unless --config is given alone].
     #[arg(long)]
     preset: Option<String>,
     /// A TOML file with the run's settings (any section of a run's config.toml): over --preset if

@@ -1,25 +1,35 @@
-//! Does a trained LDCQ run's Q rank the prior's candidates by what they really earn at the goal?
+//! Does a trained LDCQ run's Q rank the prior's candidates by what they really achieve?
 //!
-//!     cargo run --release --example q_ranking -- RUNDIR [STATES] [CANDIDATES] [QRUN...]
+//!     cargo run --release --example q_ranking -- [--far] RUNDIR [STATES] [CANDIDATES] [QRUN...]
 //!
-//! For STATES (default 12) states at rest at the maze2d target (plus U(−0.2, 0.2)² jitter), it
-//! draws CANDIDATES (default 50) latents from the run's diffusion prior with the run's decision
-//! sampler, scores each as the policy does, min_j Q_j(s, z), and executes each one closed loop for
-//! H steps in the simulator from that state, summing the γ-discounted reward. At the goal the
-//! best skill is the one that stays there, so the H-step reward is the truth a good Q should rank
-//! by. Printed per state and on average: the reward of Q's choice beside the best and the mean
+//! For STATES (default 12) start states it draws CANDIDATES (default 50) latents from the run's
+//! diffusion prior with the run's decision sampler, scores each as the policy does,
+//! min_j Q_j(s, z), and executes each one closed loop for H steps in the simulator from that
+//! state. What a candidate achieves is measured two ways:
+//! - at the goal (the default): the starts are at rest at the maze2d target (plus U(−0.2, 0.2)²
+//!   jitter), where the best skill is the one that stays, so the truth is the γ-discounted H-step
+//!   reward;
+//! - far from it (`--far`): the starts are the evaluation's own resets (D4RL's distribution,
+//!   drawn in order from one seed) whose path to the target is at least 4 units long, and the
+//!   truth is progress, how much shorter that path is after the H steps. The path length is the
+//!   shortest route through free cells, on a grid of 0.1 units.
+//!
+//! Printed per state and on average: the truth of Q's choice beside the best and the mean
 //! candidate's, of the world model's choice (least predicted distance to the goal, LDCP's rule),
-//! and Spearman's rank correlation of Q with the reward. With QRUN directories (other Q stages
-//! trained on RUNDIR's VAE and prior), the score is the mean of every run's min_j Q_j: an
-//! ensemble over Q seeds.
+//! and Spearman's rank correlation of Q with the truth; with `--far` also each start's path
+//! length, Q's value there, and how far Q's choice and the mean candidate moved (in a straight
+//! line), and over the starts the rank correlation of that value with the
+//! path length (a Q that has carried the goal's value that far falls with the distance). With
+//! QRUN directories (other Q stages trained on RUNDIR's VAE and prior), the score is the mean of
+//! every run's min_j Q_j: an ensemble over Q seeds.
 
 use std::path::PathBuf;
 
 use rand::RngExt;
 use rand_distr::{Distribution, StandardNormal};
 use skillrl::env::Env;
-use skillrl::env::maze2d::Maze2d;
-use skillrl::env::maze2d::physics::{Profile, State};
+use skillrl::env::maze2d::physics::{Profile, State, WALL_OFFSET};
+use skillrl::env::maze2d::{Layout, Maze2d, distance};
 use skillrl::env::task::Task;
 use skillrl::nn::{self, Device, Module, Tensor};
 use skillrl::pipeline::{self, RunConfig};
@@ -28,9 +38,14 @@ use skillrl::rng;
 use skillrl::run::RunDir;
 use skillrl::skill::SkillVae;
 
+/// The shortest path a `--far` start must have to the target, in maze units (cells are 1 wide).
+const FAR: f64 = 4.0;
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let usage = "usage: q_ranking RUNDIR [STATES] [CANDIDATES] [QRUN...] (LDCQ runs on a maze2d task)";
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let far = args.iter().any(|a| a == "--far");
+    args.retain(|a| a != "--far");
+    let usage = "usage: q_ranking [--far] RUNDIR [STATES] [CANDIDATES] [QRUN...] (LDCQ runs on a maze2d task)";
     let dir = PathBuf::from(args.first().ok_or(usage)?);
     let states: usize = args.get(1).map_or(Ok(12), |s| s.parse()).map_err(|_| usage)?;
     let m: usize = args.get(2).map_or(Ok(50), |s| s.parse()).map_err(|_| usage)?;
@@ -49,38 +64,153 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let env = Task::from_id(&cfg.task)?.make_env(Profile::default());
     let device = nn::device().without_autodiff();
     let goal = env.target();
+    let paths = PathLength::to(env.layout(), goal);
+    let starts = if far {
+        far_starts(&env, &paths, states)
+    } else {
+        goal_starts(goal, states)
+    };
 
-    let mut jitter = rng::seeded(7);
     let mut sums = [0.0f64; 5];
-    println!("start          H-step reward of: Q's choice   best   mean   WM's choice   Spearman(Q, reward)");
-    for p in 0..states {
-        let start = State {
-            pos: [goal[0] + jitter.random_range(-0.2..0.2), goal[1] + jitter.random_range(-0.2..0.2)],
-            vel: [0.0, 0.0],
-        };
-        let obs: Vec<f32> = [start.pos[0], start.pos[1], 0.0, 0.0].map(|v| v as f32).to_vec();
+    let (mut lengths, mut values) = (Vec::new(), Vec::new());
+    let truth = if far { "progress" } else { "H-step reward" };
+    println!(
+        "start          {truth} of: Q's choice   best   mean   WM's choice   Spearman(Q, {truth}){}",
+        if far {
+            "   path   Q's value   moved: Q's choice   mean"
+        } else {
+            ""
+        }
+    );
+    for (p, &start) in starts.iter().enumerate() {
+        let obs: Vec<f32> = [start.pos[0], start.pos[1], start.vel[0], start.vel[1]].map(|v| v as f32).to_vec();
         let state = nn::tensor_from(&obs, [1, obs.len()], &device);
         let z = source.sample(state.clone(), m, &mut [rng::stream(p as u64, rng::tag::PRIOR)])?;
         let q = ensemble_q(&learners, state.clone(), z.clone());
         let wm = wm_closeness(&vae, state, z.clone(), goal);
-        let reward = rollout_rewards(&vae, &env, start, z, cfg.q.gamma, &mut rng::seeded(1000 + p as u64), &device);
-        let best = reward.iter().copied().fold(f32::MIN, f32::max);
-        let mean = reward.iter().sum::<f32>() / m as f32;
-        let row = [reward[argmax(&q)], best, mean, reward[argmax(&wm)]].map(f64::from);
-        let rho = spearman(&q, &reward);
-        println!(
+        let (reward, ends) = rollout(&vae, &env, start, z, cfg.q.gamma, &mut rng::seeded(1000 + p as u64), &device);
+        let length = paths.at(start.pos);
+        let achieved: Vec<f32> = if far {
+            ends.iter().map(|&end| (length - paths.at(end)) as f32).collect()
+        } else {
+            reward
+        };
+        let best = achieved.iter().copied().fold(f32::MIN, f32::max);
+        let mean = achieved.iter().sum::<f32>() / m as f32;
+        let chosen = argmax(&q);
+        let row = [achieved[chosen], best, mean, achieved[argmax(&wm)]].map(f64::from);
+        let rho = spearman(&q, &achieved);
+        print!(
             "({:5.2}, {:5.2})  {:28.2} {:6.2} {:6.2} {:13.2} {:21.2}",
             start.pos[0], start.pos[1], row[0], row[1], row[2], row[3], rho
         );
+        if far {
+            let moved: Vec<f64> = ends.iter().map(|&end| distance(end, start.pos)).collect();
+            let mean_moved = moved.iter().sum::<f64>() / m as f64;
+            print!(" {:6.2} {:11.2} {:17.2} {:6.2}", length, q[chosen], moved[chosen], mean_moved);
+            lengths.push(-length as f32);
+            values.push(q[chosen]);
+        }
+        println!();
         for (s, v) in sums.iter_mut().zip(row.into_iter().chain([rho])) {
-            *s += v / states as f64;
+            *s += v / starts.len() as f64;
         }
     }
     println!(
         "mean            {:28.2} {:6.2} {:6.2} {:13.2} {:21.2}",
         sums[0], sums[1], sums[2], sums[3], sums[4]
     );
+    if far {
+        println!(
+            "Spearman(Q's value, −path length) over the starts: {:.2}",
+            spearman(&values, &lengths)
+        );
+    }
     Ok(())
+}
+
+/// `n` states at rest at the target, jittered by U(−0.2, 0.2)².
+fn goal_starts(goal: [f64; 2], n: usize) -> Vec<State> {
+    let mut jitter = rng::seeded(7);
+    (0..n)
+        .map(|_| State {
+            pos: [goal[0] + jitter.random_range(-0.2..0.2), goal[1] + jitter.random_range(-0.2..0.2)],
+            vel: [0.0, 0.0],
+        })
+        .collect()
+}
+
+/// The first `n` of the evaluation's resets (D4RL's distribution, seed 100) whose path to the
+/// target is at least [`FAR`] long.
+fn far_starts(env: &Maze2d, paths: &PathLength, n: usize) -> Vec<State> {
+    let (mut env, mut rng) = (env.clone(), rng::seeded(100));
+    let mut obs = [0.0f64; 4];
+    std::iter::repeat_with(|| {
+        env.reset(&mut rng, &mut obs);
+        env.state()
+    })
+    .filter(|s| paths.at(s.pos) >= FAR)
+    .take(n)
+    .collect()
+}
+
+/// Shortest-path lengths to one point through the maze's free cells: Dijkstra on a grid of
+/// `1 / RES` units with 8-neighbour moves (diagonal ones only where both orthogonal neighbours are
+/// free, so that no path cuts a wall's corner).
+struct PathLength {
+    rows: usize,
+    cols: usize,
+    dist: Vec<f64>,
+}
+
+const RES: usize = 10;
+
+impl PathLength {
+    fn to(layout: &Layout, target: [f64; 2]) -> Self {
+        let (rows, cols) = (layout.rows() * RES, layout.cols() * RES);
+        // Node (a, b) sits at the centre of its sub-cell. Cell i's walls span
+        // (i − 0.5 − WALL_OFFSET, i + 0.5 − WALL_OFFSET), as the simulator puts them.
+        let free = |a: i64, b: i64| {
+            a >= 0 && b >= 0 && (a as usize) < rows && (b as usize) < cols && layout.is_free(a / RES as i64, b / RES as i64)
+        };
+        let mut dist = vec![f64::INFINITY; rows * cols];
+        let start = Self::node(rows, cols, target);
+        dist[start.0 * cols + start.1] = 0.0;
+        let mut heap = std::collections::BinaryHeap::new();
+        heap.push((std::cmp::Reverse(0u64), start));
+        while let Some((_, (a, b))) = heap.pop() {
+            let d = dist[a * cols + b];
+            for (da, db) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)] {
+                let (na, nb) = (a as i64 + da, b as i64 + db);
+                let diagonal = da != 0 && db != 0;
+                if !free(na, nb) || (diagonal && !(free(a as i64 + da, b as i64) && free(a as i64, b as i64 + db))) {
+                    continue;
+                }
+                let step = if diagonal { std::f64::consts::SQRT_2 } else { 1.0 } / RES as f64;
+                let k = na as usize * cols + nb as usize;
+                if d + step < dist[k] {
+                    dist[k] = d + step;
+                    // Non-negative f64s order as their bits do.
+                    heap.push((std::cmp::Reverse((d + step).to_bits()), (na as usize, nb as usize)));
+                }
+            }
+        }
+        PathLength { rows, cols, dist }
+    }
+
+    /// The sub-cell a position lies in (clamped into the grid).
+    fn node(rows: usize, cols: usize, pos: [f64; 2]) -> (usize, usize) {
+        let at = |x: f64, n: usize| (((x + 0.5 + WALL_OFFSET) * RES as f64).floor().max(0.0) as usize).min(n - 1);
+        (at(pos[0], rows), at(pos[1], cols))
+    }
+
+    /// The path length from `pos`: its sub-cell's, plus the straight line to that sub-cell's centre.
+    fn at(&self, pos: [f64; 2]) -> f64 {
+        let (a, b) = Self::node(self.rows, self.cols, pos);
+        let centre = |k: usize| (k as f64 + 0.5) / RES as f64 - 0.5 - WALL_OFFSET;
+        let centre = [centre(a), centre(b)];
+        self.dist[a * self.cols + b] + distance(pos, centre)
+    }
 }
 
 /// The mean over `learners` of min_j Q_j(s, z_k) under the online nets, per candidate: with one
@@ -111,9 +241,17 @@ fn wm_closeness(vae: &SkillVae, state: Tensor<2>, z: Tensor<2>, goal: [f64; 2]) 
         .collect()
 }
 
-/// Σ_t γ^t r_t over H steps of each candidate executed closed loop from `start`, all in lockstep,
-/// with the decoder's action noise.
-fn rollout_rewards(vae: &SkillVae, env: &Maze2d, start: State, z: Tensor<2>, gamma: f64, rng: &mut rng::Rng, device: &Device) -> Vec<f32> {
+/// Each candidate executed closed loop for H steps from `start`, all in lockstep, with the
+/// decoder's action noise: Σ_t γ^t r_t and the position it ends at.
+fn rollout(
+    vae: &SkillVae,
+    env: &Maze2d,
+    start: State,
+    z: Tensor<2>,
+    gamma: f64,
+    rng: &mut rng::Rng,
+    device: &Device,
+) -> (Vec<f32>, Vec<[f64; 2]>) {
     let [m, _] = z.dims();
     let (obs_dim, act_dim) = (vae.obs_dim(), vae.act_dim());
     let mut envs = vec![env.clone(); m];
@@ -133,7 +271,7 @@ fn rollout_rewards(vae: &SkillVae, env: &Maze2d, start: State, z: Tensor<2>, gam
             reward[k] += (gamma.powi(t as i32) * step.reward) as f32;
         }
     }
-    reward
+    (reward, envs.iter().map(|e| e.state().pos).collect())
 }
 
 fn argmax(v: &[f32]) -> usize {

@@ -37,7 +37,7 @@ impl Default for EvalOptions {
 }
 
 /// The outcome of one episode.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Episode {
     /// Undiscounted return.
     pub ret: f64,
@@ -47,6 +47,11 @@ pub struct Episode {
     pub success: bool,
     /// Steps until the goal was first reached (1-based), if it was.
     pub time_to_goal: Option<usize>,
+    /// The first observation (the reset's).
+    pub start: Vec<f64>,
+    /// The last observation: at termination, or after the last step. Where a failed episode
+    /// ends says where the policy got stuck.
+    pub end: Vec<f64>,
 }
 
 /// Aggregated results.
@@ -98,6 +103,7 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
         let mut envs = VecEnv::new(env.clone(), n);
         let mut env_rngs: Vec<_> = ids.iter().map(|&k| rng::stream(env_seed, k)).collect();
         envs.reset(&mut env_rngs);
+        let starts = envs.obs().to_vec();
         let seeds: Vec<u64> = ids.iter().map(|&k| rng::derive(policy_seed, k)).collect();
         policy.reset(&seeds);
         let mut actions = vec![0.0; n * act_dim];
@@ -112,6 +118,7 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
         let mut returns = vec![0.0; n];
         let mut first_hit: Vec<Option<usize>> = vec![None; n];
         let mut running = vec![true; n];
+        let mut ends = vec![0.0; n * obs_dim];
         debug_assert_eq!(envs.obs().len(), n * obs_dim);
         for t in 0..task.max_episode_steps {
             policy.act(envs.obs(), &mut actions)?;
@@ -136,6 +143,7 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
                     first_hit[k] = Some(t + 1);
                 }
                 running[k] = !steps[k].terminal;
+                ends[k * obs_dim..(k + 1) * obs_dim].copy_from_slice(&envs.obs()[k * obs_dim..(k + 1) * obs_dim]);
             }
             done_steps += n as u64;
             progress(done_steps);
@@ -143,11 +151,13 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
                 break;
             }
         }
-        results.extend(returns.iter().zip(&first_hit).map(|(&ret, &hit)| Episode {
-            ret,
-            normalized: task.normalized(ret),
-            success: hit.is_some(),
-            time_to_goal: hit,
+        results.extend((0..n).map(|k| Episode {
+            ret: returns[k],
+            normalized: task.normalized(returns[k]),
+            success: first_hit[k].is_some(),
+            time_to_goal: first_hit[k],
+            start: starts[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+            end: ends[k * obs_dim..(k + 1) * obs_dim].to_vec(),
         }));
     }
     Ok(report(task, &policy.name(), opts, results))

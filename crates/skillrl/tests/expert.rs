@@ -60,3 +60,32 @@ fn random_policy_scores_near_ref_min() {
     let report = evaluate(&mut RandomPolicy::new(2), &task, &opts, &mut |_| {}).unwrap();
     eprintln!("random: return {:.2} ± {:.2}", report.return_mean, report.return_stderr);
 }
+
+#[test]
+fn episodes_record_where_they_start_and_end() {
+    use skillrl::env::Env;
+    use skillrl::rng::{self, tag};
+    let task = Task::from_id("maze2d-medium-v1").unwrap();
+    let run = |batch| {
+        let opts = EvalOptions {
+            episodes: 10,
+            seed: 3,
+            batch,
+            profile: Profile::Mj2,
+        };
+        evaluate(&mut expert(&task), &task, &opts, &mut |_| {}).unwrap()
+    };
+    let report = run(10);
+    let mut env = task.make_env(Profile::Mj2);
+    let target = env.target();
+    for (k, episode) in report.per_episode.iter().enumerate() {
+        // Episode k starts at the reset drawn from stream k of the evaluation's environment seed.
+        let mut reset = [0.0; 4];
+        env.reset(&mut rng::stream(rng::derive(3, tag::ENV), k as u64), &mut reset);
+        assert_eq!(episode.start, reset, "episode {k}");
+        // The expert ends its episodes holding the target.
+        let d = ((episode.end[0] - target[0]).powi(2) + (episode.end[1] - target[1]).powi(2)).sqrt();
+        assert!(d < 0.5, "episode {k} ended {d} from the target");
+    }
+    assert_eq!(run(3).per_episode, report.per_episode, "the records depend on the batch size");
+}

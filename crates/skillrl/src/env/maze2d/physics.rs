@@ -24,7 +24,7 @@ pub const VELOCITY_CLIP: f64 = 5.0;
 /// Half extent of a wall box in the plane.
 const HALF: f64 = 0.5;
 /// Wall (i, j) is centred at qpos (i − 0.2, j − 0.2): world walls sit at (i+1, j+1), the body at (1.2, 1.2).
-const WALL_OFFSET: f64 = 0.2;
+pub const WALL_OFFSET: f64 = 0.2;
 /// solref time constant τ and damping ratio ζ (MuJoCo defaults).
 const SOLREF_TAU: f64 = 0.02;
 const SOLREF_ZETA: f64 = 1.0;

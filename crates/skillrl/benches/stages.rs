@@ -183,6 +183,7 @@ fn q_step() -> Stage {
         dones: (0..BATCH).map(|_| r.random::<f64>() < 0.05).collect(),
         next_states: random(&mut r, BATCH * OBS),
         support: random(&mut r, BATCH * SUPPORT * z),
+        start_support: Vec::new(),
     };
     let weights = vec![1.0; BATCH];
     Stage {

@@ -22,7 +22,7 @@ use crate::policy::ldgc::LdgcPolicy;
 use crate::policy::vq_plan::{VqCemConfig, VqCemPolicy, VqSearchConfig, VqSearchPolicy};
 use crate::policy::{BcPolicy, OposmConfig, OposmPolicy, Policy, SkillBcPolicy, SkillPolicyConfig};
 use crate::q::stage::{QStageConfig, build_support, train_q, trained_learner};
-use crate::q::support::{SupportProgress, SupportSet, SupportSource};
+use crate::q::support::{Anchor, SupportProgress, SupportSet, SupportSource};
 use crate::run::RunDir;
 use crate::skill::train::{VaeStageConfig, train_vae};
 use crate::skill::vq_train::{VqStageConfig, train_vq};
@@ -573,29 +573,33 @@ fn train_stage(cfg: &RunConfig, dataset: &Dataset, run: &RunDir, stage: &str, re
         "vq" => drop(train_vq(dataset, &cfg.vq, &dir, report)?),
         stage::SUPPORT => {
             let vae = trained_vae(cfg, run.root())?;
-            // The bar shows the generation rate where the other stages show their loss.
-            let mut shown = |p: &SupportProgress| {
-                report(&Progress {
-                    step: p.done as u64,
-                    steps: p.total as u64,
-                    loss: p.latents_per_s,
-                    val: None,
-                })
-            };
-            let prior = match cfg.algo {
-                Algo::Ldcq => Some(trained_prior(cfg, run.root(), stage::PRIOR)?),
-                _ => None,
-            };
-            let source = match &prior {
-                Some(prior) => SupportSource::Diffusion(prior, &cfg.q.support.sampler),
-                None => SupportSource::GaussianPrior(&vae),
-            };
-            drop(build_support(dataset, &vae, &source, &cfg.q, &dir, &mut shown)?)
+            let prior = support_prior(cfg, run.root())?;
+            let source = support_source(cfg, &vae, prior.as_ref());
+            drop(build_support(dataset, &vae, &source, &cfg.q, Anchor::Outcome, &dir, &mut |p| {
+                report(&support_progress(p))
+            })?)
         }
         stage::Q => {
             let vae = trained_vae(cfg, run.root())?;
             let mut support = SupportSet::open(&run.root().join(stage::SUPPORT))?;
-            drop(train_q(dataset, &vae, &mut support, &cfg.q, &dir, report)?)
+            // The conservative term's sets at the chunks' own states live with the stage that
+            // alone reads them, so that turning it on retrains only this stage.
+            let mut start = if cfg.q.learner.conservative > 0.0 {
+                let prior = support_prior(cfg, run.root())?;
+                let source = support_source(cfg, &vae, prior.as_ref());
+                Some(build_support(
+                    dataset,
+                    &vae,
+                    &source,
+                    &cfg.q,
+                    Anchor::Start,
+                    &dir.join(START_SUPPORT),
+                    &mut |_| {},
+                )?)
+            } else {
+                None
+            };
+            drop(train_q(dataset, &vae, &mut support, start.as_mut(), &cfg.q, &dir, report)?)
         }
         stage::PRIOR | stage::GOAL_PRIOR => {
             let vae = trained_vae(cfg, run.root())?;
@@ -676,6 +680,38 @@ fn stage_weights(run_dir: &Path, stage: &str) -> Result<PathBuf> {
         ));
     }
     Ok(path)
+}
+
+/// Inside the Q stage's directory: the support sets at the chunks' own states (conservative
+/// term only).
+const START_SUPPORT: &str = "start-support";
+
+/// The prior the Q stage's support sets are drawn from: LDCQ's diffusion prior; `None` for
+/// BCQ-H, whose sets come from the VAE's Gaussian prior.
+fn support_prior(cfg: &RunConfig, run_dir: &Path) -> Result<Option<LatentPrior>> {
+    match cfg.algo {
+        Algo::Ldcq => Ok(Some(trained_prior(cfg, run_dir, stage::PRIOR)?)),
+        _ => Ok(None),
+    }
+}
+
+/// Support-set generation as a stage's progress: the bar shows the generation rate where the
+/// other stages show their loss.
+fn support_progress(p: &SupportProgress) -> Progress {
+    Progress {
+        step: p.done as u64,
+        steps: p.total as u64,
+        loss: p.latents_per_s,
+        val: None,
+    }
+}
+
+/// The support sets' source: `prior` with the Q stage's sampler, else the VAE's Gaussian prior.
+fn support_source<'a>(cfg: &'a RunConfig, vae: &'a SkillVae, prior: Option<&'a LatentPrior>) -> SupportSource<'a> {
+    match prior {
+        Some(prior) => SupportSource::Diffusion(prior, &cfg.q.support.sampler),
+        None => SupportSource::GaussianPrior(vae),
+    }
 }
 
 /// The run's trained skill model, frozen: its weights are untracked, so that inference builds no

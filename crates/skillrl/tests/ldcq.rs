@@ -15,7 +15,7 @@ use skillrl::nn::{self, Module, named_params};
 use skillrl::policy::{LdcqPolicy, Policy, Proposal, SkillPolicyConfig};
 use skillrl::q::stage::{REPLAY_FILE, checkpoint_dir};
 use skillrl::q::{
-    QArch, QLearner, QLearnerConfig, QNetConfig, QStageConfig, Replay, SupportConfig, SupportSet, SupportSource, TerminalRule,
+    Anchor, QArch, QLearner, QLearnerConfig, QNetConfig, QStageConfig, Replay, SupportConfig, SupportSet, SupportSource, TerminalRule,
     build_support, train_q, trained_learner,
 };
 use skillrl::rng;
@@ -159,7 +159,7 @@ fn support_sets_are_reproducible_per_chunk_and_independent_of_the_batch() {
             batch_size,
             ..cfg.support.clone()
         };
-        let mut set = SupportSet::build(&chunks, &source, &support, seed, dir.path(), &mut |_| {}).unwrap();
+        let mut set = SupportSet::build(Anchor::Outcome, &chunks, &source, &support, seed, dir.path(), &mut |_| {}).unwrap();
         read_all(&mut set)
     };
     let reference = build(1, 17);
@@ -202,11 +202,11 @@ fn interrupted_generation_resumes_to_the_same_file() {
         ..cfg.support.clone()
     };
     let whole = tempfile::tempdir().unwrap();
-    SupportSet::build(&chunks, &source, &support(64), 5, whole.path(), &mut |_| {}).unwrap();
+    SupportSet::build(Anchor::Outcome, &chunks, &source, &support(64), 5, whole.path(), &mut |_| {}).unwrap();
 
     let dir = tempfile::tempdir().unwrap();
     let killed = catch_unwind(AssertUnwindSafe(|| {
-        SupportSet::build(&chunks, &source, &support(4), 5, dir.path(), &mut |p| {
+        SupportSet::build(Anchor::Outcome, &chunks, &source, &support(4), 5, dir.path(), &mut |p| {
             if p.done >= 12 {
                 panic!("killed after {} of {} chunks", p.done, p.total);
             }
@@ -220,14 +220,17 @@ fn interrupted_generation_resumes_to_the_same_file() {
         other => panic!("an incomplete set opened: {other:?}"),
     }
     let mut reports = Vec::new();
-    SupportSet::build(&chunks, &source, &support(7), 5, dir.path(), &mut |p| reports.push(p.done)).unwrap();
+    SupportSet::build(Anchor::Outcome, &chunks, &source, &support(7), 5, dir.path(), &mut |p| {
+        reports.push(p.done)
+    })
+    .unwrap();
     assert_eq!(chunks.len(), 25, "3 episodes of 8 windows and one terminal window");
     assert_eq!(reports, vec![19, 25], "resumed from chunk 12");
     let file = |d: &Path| std::fs::read(d.join("support.f16")).unwrap();
     assert_eq!(file(dir.path()), file(whole.path()));
 
     let more = SupportConfig { samples: 5, ..support(4) };
-    match SupportSet::build(&chunks, &source, &more, 5, dir.path(), &mut |_| {}) {
+    match SupportSet::build(Anchor::Outcome, &chunks, &source, &more, 5, dir.path(), &mut |_| {}) {
         Err(Error::Config { what, fix }) => {
             assert!(
                 what.contains("another model, sampler, seed or dataset") && fix.contains("delete"),
@@ -249,6 +252,7 @@ fn gaussian_prior_support_has_the_priors_moments() {
     let vae = tiny_vae();
     let dir = tempfile::tempdir().unwrap();
     let mut set = SupportSet::build(
+        Anchor::Outcome,
         &chunks,
         &SupportSource::GaussianPrior(&vae),
         &cfg.support,
@@ -279,7 +283,59 @@ fn gaussian_prior_support_has_the_priors_moments() {
 }
 
 fn support_for(data: &Dataset, vae: &SkillVae, cfg: &QStageConfig, dir: &Path) -> SupportSet {
-    build_support(data, vae, &SupportSource::GaussianPrior(vae), cfg, dir, &mut |_| {}).unwrap()
+    support_at(Anchor::Outcome, data, vae, cfg, dir)
+}
+
+fn support_at(anchor: Anchor, data: &Dataset, vae: &SkillVae, cfg: &QStageConfig, dir: &Path) -> SupportSet {
+    build_support(data, vae, &SupportSource::GaussianPrior(vae), cfg, anchor, dir, &mut |_| {}).unwrap()
+}
+
+/// The conservative Q stage: its start-state set holds chunk i's draws at chunk i's first state,
+/// from its own seed; the stage trains with it and logs the term, and refuses to run without it,
+/// with the outcome set in its place, or with a start set while the term is off.
+#[test]
+fn conservative_q_stage_trains_on_start_state_sets() {
+    let data = rewarded_dataset(4);
+    let vae = tiny_vae();
+    let mut cfg = q_stage(4);
+    cfg.learner.conservative = 1.0;
+    let dirs: Vec<_> = (0..4).map(|_| tempfile::tempdir().unwrap()).collect();
+    let mut outcome = support_at(Anchor::Outcome, &data, &vae, &cfg, dirs[0].path());
+    let mut start = support_at(Anchor::Start, &data, &vae, &cfg, dirs[1].path());
+    assert_eq!((outcome.anchor(), start.anchor()), (Anchor::Outcome, Anchor::Start));
+    let chunks = chunks_of(&data, &cfg);
+    let n = cfg.support.samples * vae.z_dim();
+    let state = nn::tensor_from(chunks.first_state(5), [1, 3], &nn::device());
+    let alone =
+        SupportSource::GaussianPrior(&vae).sample(state, cfg.support.samples, &mut [rng::stream(cfg.support_seed(Anchor::Start), 5)]);
+    let rounded: Vec<f32> = nn::to_vec(alone.unwrap())
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_f32())
+        .collect();
+    assert_eq!(bits(&rounded), bits(&read_all(&mut start)[5 * n..6 * n]), "chunk 5's start set");
+    assert_ne!(read_all(&mut start), read_all(&mut outcome));
+
+    let (trained, state) = train_q(&data, &vae, &mut outcome, Some(&mut start), &cfg, dirs[2].path(), &mut |_| {}).unwrap();
+    assert_eq!((state.step, trained.updates()), (4, 4));
+    let logged = metrics(dirs[2].path());
+    assert!(
+        logged
+            .iter()
+            .all(|m| m["conservative"].as_f64().is_some_and(|v| v.is_finite() && v != 0.0)),
+        "{logged:?}"
+    );
+
+    let refused = |result: Result<(QLearner, skillrl::train::TrainState)>| match result {
+        Err(Error::Config { what, .. }) => what,
+        other => panic!("expected a config error, got {:?}", other.map(|(_, s)| s)),
+    };
+    let dir = dirs[3].path();
+    assert!(refused(train_q(&data, &vae, &mut outcome, None, &cfg, dir, &mut |_| {})).contains("conservative"));
+    let mut outcome_again = support_at(Anchor::Outcome, &data, &vae, &cfg, dirs[0].path());
+    assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut outcome_again), &cfg, dir, &mut |_| {})).contains("Outcome"));
+    assert!(refused(train_q(&data, &vae, &mut start, None, &q_stage(4), dir, &mut |_| {})).contains("first states"));
+    assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut start), &q_stage(4), dir, &mut |_| {})).contains("off"));
+    assert!(!dir.join("state.json").exists(), "a refused stage wrote a checkpoint");
 }
 
 /// The metrics rows, without the timing column.
@@ -319,11 +375,17 @@ fn q_stage_resumes_exactly_and_stops_on_divergence() {
     let support_dir = tempfile::tempdir().unwrap();
     let mut support = support_for(&data, &vae, &sampled(10), support_dir.path());
     let (once, twice) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let (a, state) = train_q(&data, &vae, &mut support, &sampled(10), once.path(), &mut |_| {}).unwrap();
+    let (a, state) = train_q(&data, &vae, &mut support, None, &sampled(10), once.path(), &mut |_| {}).unwrap();
     assert_eq!(state.step, 10);
     let mut seen = Vec::new();
-    train_q(&data, &vae, &mut support, &sampled(6), twice.path(), &mut |p| seen.push(p.step)).unwrap();
-    let (b, _) = train_q(&data, &vae, &mut support, &sampled(10), twice.path(), &mut |p| seen.push(p.step)).unwrap();
+    train_q(&data, &vae, &mut support, None, &sampled(6), twice.path(), &mut |p| {
+        seen.push(p.step)
+    })
+    .unwrap();
+    let (b, _) = train_q(&data, &vae, &mut support, None, &sampled(10), twice.path(), &mut |p| {
+        seen.push(p.step)
+    })
+    .unwrap();
     assert_eq!(seen, (1..=10).collect::<Vec<_>>());
     assert_eq!(learner_params(&a), learner_params(&b), "weights after resume");
     assert_eq!(b.updates(), 10);
@@ -339,12 +401,12 @@ fn q_stage_resumes_exactly_and_stops_on_divergence() {
     assert!(checkpoint_dir(twice.path(), 10).is_dir() && !checkpoint_dir(twice.path(), 8).exists());
     println!("metrics at step 10: {}", metrics(once.path())[4]);
     let means = tempfile::tempdir().unwrap();
-    let (c, _) = train_q(&data, &vae, &mut support, &q_stage(10), means.path(), &mut |_| {}).unwrap();
+    let (c, _) = train_q(&data, &vae, &mut support, None, &q_stage(10), means.path(), &mut |_| {}).unwrap();
     assert_ne!(learner_params(&a), learner_params(&c), "sampled latents trained as the means");
 
     let mut wild = sampled(40);
     wild.learner.optim.lr = 1e30;
-    let err = train_q(&data, &vae, &mut support, &wild, twice.path(), &mut |_| {}).unwrap_err();
+    let err = train_q(&data, &vae, &mut support, None, &wild, twice.path(), &mut |_| {}).unwrap_err();
     let Error::Training { what, fix } = &err else {
         panic!("expected a training error, got {err:?}")
     };
@@ -472,10 +534,12 @@ fn tiny_ldcq_and_bcq_h_runs_complete() -> Result<()> {
     ] {
         let (support_dir, q_dir) = (dir(&format!("{name}-support")), dir(&format!("{name}-q")));
         let mut reports = Vec::new();
-        let mut support = build_support(&data, &vae, &source, &cfg, &support_dir, &mut |p| reports.push((p.done, p.total)))?;
+        let mut support = build_support(&data, &vae, &source, &cfg, Anchor::Outcome, &support_dir, &mut |p| {
+            reports.push((p.done, p.total))
+        })?;
         assert_eq!(support.source(), source.name());
         assert_eq!(reports.last(), Some(&(support.len(), support.len())));
-        let (trained, state) = train_q(&data, &vae, &mut support, &cfg, &q_dir, &mut |_| {})?;
+        let (trained, state) = train_q(&data, &vae, &mut support, None, &cfg, &q_dir, &mut |_| {})?;
         assert_eq!(state.step, 5);
         for file in ["support.f16", "support.json"] {
             assert!(support_dir.join(file).is_file(), "{name}: {file}");

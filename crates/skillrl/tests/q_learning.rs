@@ -231,6 +231,11 @@ fn configs_validate_naming_the_field() {
         ..QLearnerConfig::default()
     };
     assert!(config_message(no_polyak.validate()).contains("`polyak_tau`"));
+    let negative = QLearnerConfig {
+        conservative: -1.0,
+        ..QLearnerConfig::default()
+    };
+    assert!(config_message(negative.validate()).contains("`conservative`"));
 
     // Plain serde data: defaults round-trip through TOML, unknown keys are refused.
     let cfg = QLearnerConfig::default();
@@ -333,6 +338,7 @@ fn chain_batch() -> QBatch {
         dones: vec![false, true, false, true],
         next_states: [S1, S2, S1, S2].concat(),
         support: [ZA, ZB].concat().repeat(4),
+        start_support: Vec::new(),
     }
 }
 
@@ -526,6 +532,7 @@ fn random_batch(step: u64) -> QBatch {
         dones: (0..b).map(|i| i % 3 == 0).collect(),
         next_states: uniform_values(&mut rng, b * 3),
         support: uniform_values(&mut rng, b * 4 * 2),
+        start_support: Vec::new(),
     }
 }
 
@@ -572,6 +579,120 @@ fn weights_multiply_each_sample_and_a_zero_weight_gives_no_gradient() {
     let mut ones = weights;
     ones[2] = 1.0;
     assert_ne!(run(&batch, &ones).1, run(&other, &ones).1);
+}
+
+/// `random_batch` with support sets at its own states too.
+fn conservative_batch(step: u64) -> QBatch {
+    let mut rng = rng::stream(78, step);
+    let batch = random_batch(step);
+    QBatch {
+        start_support: uniform_values(&mut rng, batch.len() * batch.n_support * batch.z_dim),
+        ..batch
+    }
+}
+
+/// The conservative term of net j on `batch`, mean_i w_i·(log Σ_k exp Q_j(s_i, ẑ_ik) − Q_j(s_i, z_i)),
+/// computed pair by pair with `forward` (not the learner's `forward_support`) and summed in f64.
+fn conservative_by_hand(learner: &QLearner, j: usize, batch: &QBatch, weights: &[f32]) -> f64 {
+    let dev = nn::device();
+    let (b, n, s, z) = (batch.len(), batch.n_support, batch.state_dim, batch.z_dim);
+    let q = |states: Vec<f32>, latents: &[f32], rows: usize| -> Vec<f64> {
+        let states = tensor_from(&states, [rows, s], &dev);
+        let latents = tensor_from(latents, [rows, z], &dev);
+        to_vec(learner.online(j).forward(states, latents))
+            .into_iter()
+            .map(f64::from)
+            .collect()
+    };
+    let data = q(batch.states.clone(), &batch.latents, b);
+    let repeated: Vec<f32> = batch.states.chunks(s).flat_map(|row| row.repeat(n)).collect();
+    let proposals = q(repeated, &batch.start_support, b * n);
+    (0..b)
+        .map(|i| {
+            let lse = proposals[i * n..(i + 1) * n].iter().map(|v| v.exp()).sum::<f64>().ln();
+            f64::from(weights[i]) * (lse - data[i])
+        })
+        .sum::<f64>()
+        / b as f64
+}
+
+#[test]
+fn conservative_loss_adds_alpha_times_the_logsumexp_gap() {
+    let dev = nn::device();
+    let alpha = 0.7;
+    let cfg = QLearnerConfig {
+        conservative: alpha,
+        ..small_config()
+    };
+    let weights = [1.0f32, 0.5, 0.0, 1.0, 0.25, 2.0];
+    let batch = conservative_batch(0);
+    let mut learner = QLearner::new(&cfg, 3, 2, 21, &dev).unwrap();
+    let by_hand: Vec<f64> = (0..2).map(|j| conservative_by_hand(&learner, j, &batch, &weights)).collect();
+    let update = learner.update(&batch, &weights).unwrap();
+    // The TD part alone is what the same learner without the term reports.
+    let mut plain = QLearner::new(&small_config(), 3, 2, 21, &dev).unwrap();
+    let td_only = plain
+        .update(
+            &QBatch {
+                start_support: Vec::new(),
+                ..batch.clone()
+            },
+            &weights,
+        )
+        .unwrap();
+    assert_eq!(update.td0, td_only.td0, "the term changed the TD errors");
+    for (j, (loss, td_loss)) in [(update.loss0, td_only.loss0), (update.loss1, td_only.loss1)]
+        .into_iter()
+        .enumerate()
+    {
+        let want = td_loss + alpha * by_hand[j];
+        println!("net {j}: loss {loss:.6}, TD {td_loss:.6} + α·{:.6} = {want:.6}", by_hand[j]);
+        assert!((loss - want).abs() < 1e-5 * (1.0 + want.abs()), "net {j}");
+    }
+    let mean = (by_hand[0] + by_hand[1]) / 2.0;
+    assert!((update.conservative - mean).abs() < 1e-5 * (1.0 + mean.abs()));
+    assert_eq!(td_only.conservative, 0.0);
+    // log Σ exp over n = 4 proposals is at least their max, so the term is no smaller than the
+    // gap to the best proposal: with random nets it is positive here.
+    assert!(mean > 0.0);
+}
+
+#[test]
+fn conservative_training_lowers_the_proposals_against_the_data_latent() {
+    let dev = nn::device();
+    let gap_after = |alpha: f64| {
+        let cfg = QLearnerConfig {
+            conservative: alpha,
+            ..small_config()
+        };
+        let mut learner = QLearner::new(&cfg, 3, 2, 5, &dev).unwrap();
+        let batch = conservative_batch(3);
+        let ones = vec![1.0f32; batch.len()];
+        for _ in 0..60 {
+            learner.update(&batch, &ones).unwrap();
+        }
+        (0..2).map(|j| conservative_by_hand(&learner, j, &batch, &ones)).sum::<f64>() / 2.0
+    };
+    let (off, on) = (gap_after(0.0), gap_after(5.0));
+    println!("log Σ exp Q(s, ẑ) − Q(s, z) after 60 updates: {off:.3} without the term, {on:.3} with α = 5");
+    assert!(on < off - 0.5, "{on} against {off}");
+}
+
+#[test]
+fn conservative_learner_refuses_a_batch_without_start_sets() {
+    let dev = nn::device();
+    let cfg = QLearnerConfig {
+        conservative: 1.0,
+        ..small_config()
+    };
+    let mut learner = QLearner::new(&cfg, 3, 2, 21, &dev).unwrap();
+    let message = config_message(learner.update(&random_batch(0), &[1.0; 6]));
+    assert!(message.contains("start_support"), "{message}");
+    let mut short = conservative_batch(0);
+    short.start_support.pop();
+    let message = config_message(learner.update(&short, &[1.0; 6]));
+    assert!(message.contains("`start_support`"), "{message}");
+    assert_eq!(learner.updates(), 0);
 }
 
 #[test]

@@ -15,6 +15,17 @@
 //! reference multiplies a `(B, 1)` TD² by `(B,)` weights, which broadcasts to `(B, B)` and
 //! reduces to mean(w)·mean(δ²), so its importance weighting only rescales the loss
 //! (reference-spec.md §5.4, §9 item 7).
+//!
+//! # The conservative term (off by default; not in the thesis)
+//!
+//! With α = [`QLearnerConfig::conservative`] > 0, net j's loss also has
+//! α·mean_i w_i·(log Σ_k exp Q_j(s_i, ẑ_ik) − Q_j(s_i, z_i)), the CQL(H) regulariser of Kumar et
+//! al. (2020) with the prior's proposals ẑ_ik ~ p(z | s_i) at the transition's own state in place
+//! of CQL's uniform actions. It lowers Q on the latents the prior proposes at s_i, the largest the
+//! most, and raises it on the latent the data took there. Why: on maze2d-large the prior proposes,
+//! at a state by a wall, latents that push into that wall (they move freely one cell away), and Q
+//! rates them as it would there; the policy's argmax then picks them and the agent stalls
+//! (issue 5). The TD loss alone never corrects Q on a latent no transition took.
 
 use std::path::Path;
 
@@ -44,6 +55,9 @@ pub struct QLearnerConfig {
     pub target_rule: TargetRule,
     /// The replay buffer the pipeline samples batches from.
     pub replay: ReplayConfig,
+    /// Weight α ≥ 0 of the conservative term (module docs); 0, the thesis and the reference,
+    /// turns it off. When on, batches carry support sets at their own states.
+    pub conservative: f64,
 }
 
 impl Default for QLearnerConfig {
@@ -57,6 +71,7 @@ impl Default for QLearnerConfig {
             polyak_tau: 0.005,
             target_rule: TargetRule::MaxMin,
             replay: ReplayConfig::default(),
+            conservative: 0.0,
         }
     }
 }
@@ -71,6 +86,12 @@ impl QLearnerConfig {
             return Err(Error::config(
                 format!("Q-learning `polyak_tau` must be in (0, 1], got {}", self.polyak_tau),
                 "use 0.005 (the reference; 1 copies the online nets every update)",
+            ));
+        }
+        if !(self.conservative.is_finite() && self.conservative >= 0.0) {
+            return Err(Error::config(
+                format!("Q-learning `conservative` must be a finite α ≥ 0, got {}", self.conservative),
+                "use 0 (off, the thesis) or a weight such as 1",
             ));
         }
         Ok(())
@@ -101,6 +122,9 @@ pub struct QBatch {
     pub next_states: Vec<f32>,
     /// Candidate latents at each next state, `[B, n, Z]`.
     pub support: Vec<f32>,
+    /// Candidate latents at each transition's own state s_t, `[B, n, Z]`, for the conservative
+    /// term; empty when it is off.
+    pub start_support: Vec<f32>,
 }
 
 impl QBatch {
@@ -126,7 +150,7 @@ impl QBatch {
                 "gather at least one transition with its state, latent and support set",
             ));
         }
-        let lengths = [
+        let mut lengths = vec![
             ("states", self.states.len(), b * self.state_dim),
             ("latents", self.latents.len(), b * self.z_dim),
             ("discounts", self.discounts.len(), b),
@@ -134,6 +158,9 @@ impl QBatch {
             ("next_states", self.next_states.len(), b * self.state_dim),
             ("support", self.support.len(), b * self.n_support * self.z_dim),
         ];
+        if !self.start_support.is_empty() {
+            lengths.push(("start_support", self.start_support.len(), b * self.n_support * self.z_dim));
+        }
         if let Some((name, got, want)) = lengths.iter().find(|(_, got, want)| got != want) {
             return Err(Error::config(
                 format!("Q batch `{name}` has {got} values, expected {want} (B = {b})"),
@@ -163,6 +190,9 @@ pub struct QUpdate {
     pub q_mean: f64,
     /// Mean target over the batch and both nets.
     pub target_mean: f64,
+    /// The conservative term before α, mean_i w_i·(log Σ_k exp Q_j(s_i, ẑ_ik) − Q_j(s_i, z_i)),
+    /// averaged over both nets; 0 when it is off.
+    pub conservative: f64,
 }
 
 /// One online net, its target, its optimiser.
@@ -329,9 +359,18 @@ impl QLearner {
                 "pass the weights Replay::sample returned with the batch's indices (or all 1)",
             ));
         }
+        let alpha = self.config.conservative;
+        if alpha > 0.0 && batch.start_support.is_empty() {
+            return Err(Error::config(
+                "Q update: the conservative term is on but the batch has no support sets at its own states",
+                "gather `start_support` with the batch (the Q stage does, from its start-state support set)",
+            ));
+        }
         let states = nn::tensor_from(&batch.states, [b, batch.state_dim], &self.device);
         let latents = nn::tensor_from(&batch.latents, [b, batch.z_dim], &self.device);
         let w = nn::tensor_from(weights, [b], &self.device);
+        let start_support = (alpha > 0.0).then(|| nn::tensor_from(&batch.start_support, [b, batch.n_support, batch.z_dim], &self.device));
+        let mut conservative = 0.0;
 
         let mut losses = Vec::with_capacity(2);
         let mut tds = Vec::with_capacity(2);
@@ -351,7 +390,17 @@ impl QLearner {
             }
             q_sum += q_host.iter().map(|&v| f64::from(v)).sum::<f64>();
             let y = nn::tensor_from(y, [b], &self.device);
-            losses.push((q - y).square().mul(w.clone()).mean());
+            let mut loss = (q.clone() - y).square().mul(w.clone()).mean();
+            if let Some(proposals) = &start_support {
+                let scores = self.online(j).forward_support(states.clone(), proposals.clone());
+                // log Σ_k exp, shifted by the (constant) row max for stability.
+                let shift = scores.clone().max_dim(1).detach();
+                let lse = (scores - shift.clone()).exp().sum_dim(1).log() + shift;
+                let term = (lse.reshape([b]) - q).mul(w.clone()).mean();
+                conservative += f64::from(nn::to_vec(term.clone())[0]) / 2.0;
+                loss = loss + term.mul_scalar(alpha);
+            }
+            losses.push(loss);
             tds.push(td);
         }
 
@@ -393,6 +442,7 @@ impl QLearner {
             grad_norm1: stats[1].grad_norm,
             q_mean: q_sum / n,
             target_mean,
+            conservative,
         })
     }
 

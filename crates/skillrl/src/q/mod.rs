@@ -27,5 +27,5 @@ pub use network::{HostQNet, QArch, QNet, QNetConfig};
 pub use replay::{PriorityKind, Replay, ReplayConfig};
 pub use stage::{QStageConfig, TerminalRule, build_support, train_q, trained_learner};
 pub use sum_tree::SumTree;
-pub use support::{SupportConfig, SupportProgress, SupportSet, SupportSource};
+pub use support::{Anchor, SupportConfig, SupportProgress, SupportSet, SupportSource};
 pub use target::{SupportTargets, TargetRule, support_targets};

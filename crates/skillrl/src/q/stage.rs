@@ -12,6 +12,9 @@
 //!    Each step samples a batch by priority, gathers the support sets of its chunks, updates
 //!    both Q-nets and writes the TD errors back as priorities.
 //!
+//! With the conservative term on ([`QLearnerConfig::conservative`]), step 1 also draws a set at
+//! every chunk's first state s_t ([`Anchor::Start`]), from its own seed, and step 2 gathers it.
+//!
 //! # Discount and terminals
 //!
 //! The target is the thesis' y = R + γ^H·(1 − d)·max_k min_j Q_j^targ(s_{t+H}, z_k) with
@@ -37,7 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use super::learner::{QBatch, QLearner, QLearnerConfig};
 use super::replay::Replay;
-use super::support::{SupportConfig, SupportProgress, SupportSet, SupportSource};
+use super::support::{Anchor, SupportConfig, SupportProgress, SupportSet, SupportSource};
 use crate::data::{ChunkSpec, Chunks, Dataset};
 use crate::diffusion::train::{LatentPairs, LatentTarget};
 use crate::error::{Error, Result};
@@ -150,19 +153,24 @@ impl QStageConfig {
         }
     }
 
-    /// The seed of the support sets (chunk i draws from stream i of it).
-    pub fn support_seed(&self) -> u64 {
-        rng::derive(self.seed, tag::PRIOR)
+    /// The seed of the support sets at `anchor` (chunk i draws from stream i of it).
+    pub fn support_seed(&self, anchor: Anchor) -> u64 {
+        let seed = rng::derive(self.seed, tag::PRIOR);
+        match anchor {
+            Anchor::Outcome => seed,
+            Anchor::Start => rng::derive(seed, tag::INIT),
+        }
     }
 }
 
-/// Generates (or resumes, or opens) the support sets of the Q stage's chunks into `dir`: the
-/// `support` stage.
+/// Generates (or resumes, or opens) the support sets of the Q stage's chunks at their `anchor`
+/// states into `dir`: the `support` stage at [`Anchor::Outcome`].
 pub fn build_support(
     dataset: &Dataset,
     vae: &SkillVae,
     source: &SupportSource<'_>,
     cfg: &QStageConfig,
+    anchor: Anchor,
     dir: &Path,
     progress: &mut dyn FnMut(&SupportProgress),
 ) -> Result<SupportSet> {
@@ -179,7 +187,7 @@ pub fn build_support(
         ));
     }
     let chunks = Chunks::new(dataset, &cfg.chunk_spec(vae.horizon()))?;
-    SupportSet::build(&chunks, source, &cfg.support, cfg.support_seed(), dir, progress)
+    SupportSet::build(anchor, &chunks, source, &cfg.support, cfg.support_seed(anchor), dir, progress)
 }
 
 /// Name of the directory of the checkpoint taken after `step` updates.
@@ -233,8 +241,16 @@ struct Transitions<'a> {
 }
 
 impl Transitions<'_> {
-    /// Transitions `idx` into `out`; `rng` draws the latents where they are sampled.
-    fn batch(&self, idx: &[usize], support: &mut SupportSet, rng: &mut Rng, out: &mut QBatch) -> Result<()> {
+    /// Transitions `idx` into `out`, with their support sets at the outcome states and, where
+    /// given, at their own states; `rng` draws the latents where they are sampled.
+    fn batch(
+        &self,
+        idx: &[usize],
+        support: &mut SupportSet,
+        start: Option<&mut SupportSet>,
+        rng: &mut Rng,
+        out: &mut QBatch,
+    ) -> Result<()> {
         let (s, z) = (self.chunks.obs_dim(), self.pairs.z_dim);
         out.state_dim = s;
         out.z_dim = z;
@@ -246,24 +262,31 @@ impl Transitions<'_> {
         out.dones = idx.iter().map(|&i| self.dones[i]).collect();
         out.next_states = idx.iter().flat_map(|&i| self.chunks.outcome_state(i)).copied().collect();
         out.support.clear();
-        support.gather(idx, &mut out.support)
+        support.gather(idx, &mut out.support)?;
+        out.start_support.clear();
+        start.map_or(Ok(()), |set| set.gather(idx, &mut out.start_support))
     }
 }
 
 /// Trains (or resumes) the Q-nets on `dataset`'s chunks, with the support sets `support` (built by
-/// [`build_support`] with the same `cfg`), checkpointing into `dir`. Returns the learner and the
-/// final state.
+/// [`build_support`] with the same `cfg`) and, for the conservative term, `start_support` (the
+/// same at [`Anchor::Start`]), checkpointing into `dir`. Returns the learner and the final state.
 pub fn train_q(
     dataset: &Dataset,
     vae: &SkillVae,
     support: &mut SupportSet,
+    mut start_support: Option<&mut SupportSet>,
     cfg: &QStageConfig,
     dir: &Path,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<(QLearner, TrainState)> {
     cfg.validate()?;
     let chunks = Chunks::new(dataset, &cfg.chunk_spec(vae.horizon()))?;
+    check_sets(cfg, support, start_support.as_deref())?;
     support.check_chunks(&chunks)?;
+    if let Some(set) = start_support.as_deref() {
+        set.check_chunks(&chunks)?;
+    }
     if support.z_dim() != vae.z_dim() {
         return Err(Error::config(
             format!(
@@ -340,7 +363,13 @@ pub fn train_q(
     while state.step < cfg.steps {
         let step = state.step;
         let (idx, weights) = replay.sample(cfg.batch_size, step, &mut rng::stream(sample_seed, step));
-        transitions.batch(&idx, support, &mut rng::stream(latent_seed, step), &mut batch)?;
+        transitions.batch(
+            &idx,
+            support,
+            start_support.as_deref_mut(),
+            &mut rng::stream(latent_seed, step),
+            &mut batch,
+        )?;
         let update = learner
             .update(&batch, &weights)
             .and_then(|u| replay.update(&idx, &u.td0, &u.td1).map(|()| u))
@@ -354,7 +383,7 @@ pub fn train_q(
             metrics.append(&serde_json::json!({
                 "step": state.step, "split": "train",
                 "loss": 0.5 * (update.loss0 + update.loss1), "loss0": update.loss0, "loss1": update.loss1,
-                "q_mean": update.q_mean, "target_mean": update.target_mean,
+                "q_mean": update.q_mean, "target_mean": update.target_mean, "conservative": update.conservative,
                 "td_abs_mean": td_sum / (2 * idx.len()) as f64, "td_abs_max": td_max,
                 "grad_norm0": update.grad_norm0, "grad_norm1": update.grad_norm1,
                 "beta": cfg.learner.replay.beta(step), "weight_mean": weight_mean, "lr": learner.lr(),
@@ -373,6 +402,42 @@ pub fn train_q(
         });
     }
     Ok((learner, state))
+}
+
+/// Fails unless `support` is drawn at the outcome states and, exactly when the conservative term
+/// is on, `start` at the first states with as many latents per chunk and the same z_dim.
+fn check_sets(cfg: &QStageConfig, support: &SupportSet, start: Option<&SupportSet>) -> Result<()> {
+    let regenerate = "regenerate the support sets (the `support` stage, and `start-support` in the Q stage's directory)";
+    if support.anchor() != Anchor::Outcome {
+        return Err(Error::config(
+            "the Q stage's support set is drawn at the chunks' first states, not their outcome states",
+            regenerate,
+        ));
+    }
+    match (cfg.learner.conservative > 0.0, start) {
+        (true, None) => Err(Error::config(
+            "the conservative term is on (`q.learner.conservative` > 0) but no support set at the chunks' first states was given",
+            "build one with build_support(…, Anchor::Start, …); `skillrl run` does",
+        )),
+        (false, Some(_)) => Err(Error::config(
+            "a support set at the chunks' first states was given but the conservative term is off",
+            "set `q.learner.conservative` > 0, or pass none",
+        )),
+        (true, Some(set)) if set.anchor() != Anchor::Start || set.samples() != support.samples() || set.z_dim() != support.z_dim() => {
+            Err(Error::config(
+                format!(
+                    "the start-state support set has {} latents of {} dimensions per chunk (drawn at the {:?} states), the outcome set {} of {}",
+                    set.samples(),
+                    set.z_dim(),
+                    set.anchor(),
+                    support.samples(),
+                    support.z_dim()
+                ),
+                regenerate,
+            ))
+        }
+        _ => Ok(()),
+    }
 }
 
 /// A failed update as the stage reports it: the step, what the learner said, and where the

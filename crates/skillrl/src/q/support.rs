@@ -1,6 +1,8 @@
 //! Latent support sets: for every chunk's outcome state s_{t+H}, n latents proposed by a sampler
 //! of p(z | s_{t+H}), the candidates the batch-constrained TD target maximises over (thesis
-//! Alg. 3 lines 5–10; reference-spec.md §4, §9 item 8).
+//! Alg. 3 lines 5–10; reference-spec.md §4, §9 item 8). The same kind of set at each chunk's
+//! first state s_t ([`Anchor::Start`]) feeds the optional conservative term of
+//! [`QLearnerConfig::conservative`](super::QLearnerConfig::conservative).
 //!
 //! - [`SupportSource::Diffusion`] (LDCQ): the latent diffusion prior p_ψ(z | s) with a sampler.
 //! - [`SupportSource::GaussianPrior`] (BCQ-H): the skill VAE's conditional Gaussian prior,
@@ -223,10 +225,33 @@ pub struct SupportProgress {
     pub latents_per_s: f64,
 }
 
+/// Which state of each chunk a support set is drawn at.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Anchor {
+    /// s_{t+H}, where the TD target bootstraps.
+    #[default]
+    Outcome,
+    /// s_t, the transition's own state.
+    Start,
+}
+
+impl Anchor {
+    fn state<'a>(self, chunks: &Chunks<'a>, i: usize) -> &'a [f32] {
+        match self {
+            Anchor::Outcome => chunks.outcome_state(i),
+            Anchor::Start => chunks.first_state(i),
+        }
+    }
+}
+
 /// What a set was generated from: a set is reused only for the same key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct SupportKey {
+    /// Absent from sets made before start-state sets existed, which are all outcome sets.
+    #[serde(default)]
+    anchor: Anchor,
     chunks: usize,
     samples: usize,
     z_dim: usize,
@@ -257,10 +282,12 @@ pub struct SupportSet {
 }
 
 impl SupportSet {
-    /// Generates the support set of every chunk's outcome state into `dir`, or resumes an
-    /// interrupted generation there, or opens a finished one; chunk i's set is drawn from stream i
-    /// of `seed`. Fails if `dir` holds a set generated from anything else (see the module docs).
+    /// Generates the support set of every chunk's `anchor` state (the TD target's: the outcome
+    /// state) into `dir`, or resumes an interrupted generation there, or opens a finished one;
+    /// chunk i's set is drawn from stream i of `seed`. Fails if `dir` holds a set generated from
+    /// anything else (see the module docs).
     pub fn build(
+        anchor: Anchor,
         chunks: &Chunks<'_>,
         source: &SupportSource<'_>,
         cfg: &SupportConfig,
@@ -271,6 +298,7 @@ impl SupportSet {
         cfg.validate()?;
         source.validate(chunks.obs_dim())?;
         let key = SupportKey {
+            anchor,
             chunks: chunks.len(),
             samples: cfg.samples,
             z_dim: source.z_dim(),
@@ -281,7 +309,7 @@ impl SupportSet {
                 SupportSource::GaussianPrior(_) => None,
             },
             model_hash: source.model_hash(),
-            conditions_hash: conditions_hash(chunks),
+            conditions_hash: conditions_hash(chunks, anchor),
         };
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         let (data_path, meta_path) = (dir.join(SUPPORT_FILE), dir.join(META_FILE));
@@ -316,7 +344,7 @@ impl SupportSet {
         let mut bytes = Vec::new();
         while done < key.chunks {
             let end = (done + cfg.batch_size).min(key.chunks);
-            let states: Vec<f32> = (done..end).flat_map(|i| chunks.outcome_state(i)).copied().collect();
+            let states: Vec<f32> = (done..end).flat_map(|i| anchor.state(chunks, i)).copied().collect();
             let states = nn::tensor_from(&states, [end - done, chunks.obs_dim()], &device);
             let mut rngs: Vec<Rng> = (done..end).map(|i| rng::stream(seed, i as u64)).collect();
             let latents = nn::to_vec(source.sample(states, key.samples, &mut rngs)?);
@@ -418,10 +446,15 @@ impl SupportSet {
         &self.key.source
     }
 
-    /// Fails unless the set was generated for exactly these chunks (count and outcome states),
+    /// The chunk state the set was drawn at.
+    pub fn anchor(&self) -> Anchor {
+        self.key.anchor
+    }
+
+    /// Fails unless the set was generated for exactly these chunks (count and anchor states),
     /// so that row i is chunk i's set.
     pub fn check_chunks(&self, chunks: &Chunks<'_>) -> Result<()> {
-        if self.key.chunks != chunks.len() || self.key.conditions_hash != conditions_hash(chunks) {
+        if self.key.chunks != chunks.len() || self.key.conditions_hash != conditions_hash(chunks, self.key.anchor) {
             return Err(Error::config(
                 format!(
                     "the support set {} was generated for {} other chunks, not these {}",
@@ -517,11 +550,11 @@ fn write_meta(path: &Path, meta: &SupportMeta) -> Result<()> {
     fsio::write_atomic(path, text.as_bytes())
 }
 
-/// A hash of every chunk's outcome state, in order: a set belongs to one list of conditions.
-fn conditions_hash(chunks: &Chunks<'_>) -> u64 {
+/// A hash of every chunk's `anchor` state, in order: a set belongs to one list of conditions.
+fn conditions_hash(chunks: &Chunks<'_>, anchor: Anchor) -> u64 {
     let mut h = Fnv::new();
     for i in 0..chunks.len() {
-        chunks.outcome_state(i).iter().for_each(|v| h.bytes(&v.to_bits().to_le_bytes()));
+        anchor.state(chunks, i).iter().for_each(|v| h.bytes(&v.to_bits().to_le_bytes()));
     }
     h.0
 }

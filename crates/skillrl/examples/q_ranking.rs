@@ -18,7 +18,8 @@
 //! candidate's, of the world model's choice (least predicted distance to the goal, LDCP's rule),
 //! and Spearman's rank correlation of Q with the truth; with `--far` also each start's path
 //! length, Q's value there, and how far Q's choice and the mean candidate moved (in a straight
-//! line), and over the starts the rank correlation of that value with the
+//! line), the means apart for the starts within 3.5 of the target in a straight line (behind a
+//! wall from it, since their paths are at least 4), and over the starts the rank correlation of that value with the
 //! path length (a Q that has carried the goal's value that far falls with the distance). With
 //! QRUN directories (other Q stages trained on RUNDIR's VAE and prior), the score is the mean of
 //! every run's min_j Q_j: an ensemble over Q seeds.
@@ -40,6 +41,9 @@ use skillrl::skill::SkillVae;
 
 /// The shortest path a `--far` start must have to the target, in maze units (cells are 1 wide).
 const FAR: f64 = 4.0;
+/// `--far` also averages the starts within this straight-line distance of the target apart: such
+/// a start with a path of [`FAR`] or more has a wall between it and the target.
+const NEAR: f64 = 3.5;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args: Vec<String> = std::env::args().skip(1).collect();
@@ -71,7 +75,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         goal_starts(goal, states)
     };
 
-    let mut sums = [0.0f64; 5];
+    // Per start: the printed columns (Q's choice, best, mean, WM's choice, Spearman, and with
+    // --far how far Q's choice and the mean candidate moved) and whether it is near the target.
+    let mut rows: Vec<([f64; 7], bool)> = Vec::new();
     let (mut lengths, mut values) = (Vec::new(), Vec::new());
     let truth = if far { "progress" } else { "H-step reward" };
     println!(
@@ -104,29 +110,54 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "({:5.2}, {:5.2})  {:28.2} {:6.2} {:6.2} {:13.2} {:21.2}",
             start.pos[0], start.pos[1], row[0], row[1], row[2], row[3], rho
         );
+        let moved: Vec<f64> = ends.iter().map(|&end| distance(end, start.pos)).collect();
+        let mean_moved = moved.iter().sum::<f64>() / m as f64;
         if far {
-            let moved: Vec<f64> = ends.iter().map(|&end| distance(end, start.pos)).collect();
-            let mean_moved = moved.iter().sum::<f64>() / m as f64;
             print!(" {:6.2} {:11.2} {:17.2} {:6.2}", length, q[chosen], moved[chosen], mean_moved);
             lengths.push(-length as f32);
             values.push(q[chosen]);
         }
         println!();
-        for (s, v) in sums.iter_mut().zip(row.into_iter().chain([rho])) {
-            *s += v / starts.len() as f64;
-        }
+        let [a, b, c, d] = row;
+        rows.push(([a, b, c, d, rho, moved[chosen], mean_moved], distance(start.pos, goal) < NEAR));
     }
-    println!(
-        "mean            {:28.2} {:6.2} {:6.2} {:13.2} {:21.2}",
-        sums[0], sums[1], sums[2], sums[3], sums[4]
-    );
+    print_mean("mean", rows.iter().map(|(r, _)| r), far);
     if far {
+        print_mean(
+            &format!("mean, < {NEAR} from the target"),
+            rows.iter().filter(|(_, near)| *near).map(|(r, _)| r),
+            far,
+        );
+        print_mean(
+            &format!("mean, ≥ {NEAR} from it"),
+            rows.iter().filter(|(_, near)| !*near).map(|(r, _)| r),
+            far,
+        );
         println!(
             "Spearman(Q's value, −path length) over the starts: {:.2}",
             spearman(&values, &lengths)
         );
     }
     Ok(())
+}
+
+/// Prints the column means of `rows` under `label` (with their count), with the moved columns
+/// where `far`.
+fn print_mean<'a>(label: &str, rows: impl Iterator<Item = &'a [f64; 7]>, far: bool) {
+    let (mut sums, mut n) = ([0.0f64; 7], 0usize);
+    for row in rows {
+        sums.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+        n += 1;
+    }
+    let m = sums.map(|s| s / n.max(1) as f64);
+    print!(
+        "{label} ({n} starts)\n{:43.2} {:6.2} {:6.2} {:13.2} {:21.2}",
+        m[0], m[1], m[2], m[3], m[4]
+    );
+    if far {
+        print!(" {:37.2} {:6.2}", m[5], m[6]);
+    }
+    println!();
 }
 
 /// `n` states at rest at the target, jittered by U(−0.2, 0.2)².

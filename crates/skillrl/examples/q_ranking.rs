@@ -16,12 +16,12 @@
 //!
 //! Printed per state and on average: the truth of Q's choice beside the best and the mean
 //! candidate's, of the world model's choice (least predicted distance to the goal, LDCP's rule),
-//! and Spearman's rank correlation of Q with the truth; with `--far` also each start's path
+//! and Spearman's rank correlation of Q with the truth. With `--far` also each start's path
 //! length, Q's value there, and how far Q's choice and the mean candidate moved (in a straight
-//! line), the means apart for the starts within 3.5 of the target in a straight line (behind a
-//! wall from it, since their paths are at least 4), and over the starts the rank correlation of that value with the
-//! path length (a Q that has carried the goal's value that far falls with the distance). With
-//! QRUN directories (other Q stages trained on RUNDIR's VAE and prior), the score is the mean of
+//! line); the means apart for the starts within 3.5 of the target in a straight line (behind a
+//! wall from it, since their paths are at least 4); and over the starts the rank correlation of
+//! Q's value with the path length (a Q that has carried the goal's value that far falls with the
+//! distance). With QRUN directories (other Q stages trained on RUNDIR's VAE and prior), the score is the mean of
 //! every run's min_j Q_j: an ensemble over Q seeds.
 
 use std::path::PathBuf;

@@ -143,13 +143,18 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
                     first_hit[k] = Some(t + 1);
                 }
                 running[k] = !steps[k].terminal;
-                ends[k * obs_dim..(k + 1) * obs_dim].copy_from_slice(&envs.obs()[k * obs_dim..(k + 1) * obs_dim]);
+                if !running[k] {
+                    ends[k * obs_dim..(k + 1) * obs_dim].copy_from_slice(&envs.obs()[k * obs_dim..(k + 1) * obs_dim]);
+                }
             }
             done_steps += n as u64;
             progress(done_steps);
             if !running.iter().any(|&r| r) {
                 break;
             }
+        }
+        for k in (0..n).filter(|&k| running[k]) {
+            ends[k * obs_dim..(k + 1) * obs_dim].copy_from_slice(&envs.obs()[k * obs_dim..(k + 1) * obs_dim]);
         }
         results.extend((0..n).map(|k| Episode {
             ret: returns[k],

@@ -158,6 +158,8 @@ impl QStageConfig {
         let seed = rng::derive(self.seed, tag::PRIOR);
         match anchor {
             Anchor::Outcome => seed,
+            // Any tag gives the start sets a stream of their own; INIT is the one they were
+            // first drawn with.
             Anchor::Start => rng::derive(seed, tag::INIT),
         }
     }

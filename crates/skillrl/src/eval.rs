@@ -118,7 +118,8 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
         let mut returns = vec![0.0; n];
         let mut first_hit: Vec<Option<usize>> = vec![None; n];
         let mut running = vec![true; n];
-        let mut ends = vec![0.0; n * obs_dim];
+        // The last observation of each episode that terminated, taken when it did.
+        let mut ended: Vec<Option<Vec<f64>>> = vec![None; n];
         debug_assert_eq!(envs.obs().len(), n * obs_dim);
         for t in 0..task.max_episode_steps {
             policy.act(envs.obs(), &mut actions)?;
@@ -144,7 +145,7 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
                 }
                 running[k] = !steps[k].terminal;
                 if !running[k] {
-                    ends[k * obs_dim..(k + 1) * obs_dim].copy_from_slice(&envs.obs()[k * obs_dim..(k + 1) * obs_dim]);
+                    ended[k] = Some(envs.obs()[k * obs_dim..(k + 1) * obs_dim].to_vec());
                 }
             }
             done_steps += n as u64;
@@ -153,16 +154,14 @@ pub fn evaluate(policy: &mut dyn Policy, task: &Task, opts: &EvalOptions, progre
                 break;
             }
         }
-        for k in (0..n).filter(|&k| running[k]) {
-            ends[k * obs_dim..(k + 1) * obs_dim].copy_from_slice(&envs.obs()[k * obs_dim..(k + 1) * obs_dim]);
-        }
+        let row = |obs: &[f64], k: usize| obs[k * obs_dim..(k + 1) * obs_dim].to_vec();
         results.extend((0..n).map(|k| Episode {
             ret: returns[k],
             normalized: task.normalized(returns[k]),
             success: first_hit[k].is_some(),
             time_to_goal: first_hit[k],
-            start: starts[k * obs_dim..(k + 1) * obs_dim].to_vec(),
-            end: ends[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+            start: row(&starts, k),
+            end: ended[k].take().unwrap_or_else(|| row(envs.obs(), k)),
         }));
     }
     Ok(report(task, &policy.name(), opts, results))

@@ -594,7 +594,7 @@ fn train_stage(cfg: &RunConfig, dataset: &Dataset, run: &RunDir, stage: &str, re
                     &cfg.q,
                     Anchor::Start,
                     &dir.join(START_SUPPORT),
-                    &mut |_| {},
+                    &mut |p| report(&support_progress(p)),
                 )?)
             } else {
                 None

@@ -150,17 +150,21 @@ impl QBatch {
                 "gather at least one transition with its state, latent and support set",
             ));
         }
-        let mut lengths = vec![
+        // `start_support` is optional: empty, or one set per transition.
+        let start_support = if self.start_support.is_empty() {
+            0
+        } else {
+            b * self.n_support * self.z_dim
+        };
+        let lengths = [
             ("states", self.states.len(), b * self.state_dim),
             ("latents", self.latents.len(), b * self.z_dim),
             ("discounts", self.discounts.len(), b),
             ("dones", self.dones.len(), b),
             ("next_states", self.next_states.len(), b * self.state_dim),
             ("support", self.support.len(), b * self.n_support * self.z_dim),
+            ("start_support", self.start_support.len(), start_support),
         ];
-        if !self.start_support.is_empty() {
-            lengths.push(("start_support", self.start_support.len(), b * self.n_support * self.z_dim));
-        }
         if let Some((name, got, want)) = lengths.iter().find(|(_, got, want)| got != want) {
             return Err(Error::config(
                 format!("Q batch `{name}` has {got} values, expected {want} (B = {b})"),

@@ -292,7 +292,8 @@ fn support_at(anchor: Anchor, data: &Dataset, vae: &SkillVae, cfg: &QStageConfig
 
 /// The conservative Q stage: its start-state set holds chunk i's draws at chunk i's first state,
 /// from its own seed; the stage trains with it and logs the term, and refuses to run without it,
-/// with the outcome set in its place, or with a start set while the term is off.
+/// with the outcome set in its place, with a start set while the term is off, or with sets that
+/// another seed or count of latents drew.
 #[test]
 fn conservative_q_stage_trains_on_start_state_sets() {
     let data = rewarded_dataset(4);
@@ -335,6 +336,16 @@ fn conservative_q_stage_trains_on_start_state_sets() {
     assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut outcome_again), &cfg, dir, &mut |_| {})).contains("Outcome"));
     assert!(refused(train_q(&data, &vae, &mut start, None, &q_stage(4), dir, &mut |_| {})).contains("first states"));
     assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut start), &q_stage(4), dir, &mut |_| {})).contains("off"));
+    // Sets drawn for another `q.seed` or count (a support stage linked from another run).
+    let reseeded = QStageConfig {
+        seed: cfg.seed + 1,
+        ..cfg.clone()
+    };
+    assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut start), &reseeded, dir, &mut |_| {})).contains("seed"));
+    let mut more = reseeded.clone();
+    more.seed = cfg.seed;
+    more.support.samples += 1;
+    assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut start), &more, dir, &mut |_| {})).contains("latents per chunk"));
     assert!(!dir.join("state.json").exists(), "a refused stage wrote a checkpoint");
 }
 

@@ -407,7 +407,8 @@ pub fn train_q(
 }
 
 /// Fails unless `support` is drawn at the outcome states and, exactly when the conservative term
-/// is on, `start` at the first states with as many latents per chunk and the same z_dim.
+/// is on, `start` at the first states with the same z_dim; and unless both were drawn with the
+/// seed and the count of latents that `cfg` gives them.
 fn check_sets(cfg: &QStageConfig, support: &SupportSet, start: Option<&SupportSet>) -> Result<()> {
     let regenerate = "regenerate the support sets (the `support` stage, and `start-support` in the Q stage's directory)";
     if support.anchor() != Anchor::Outcome {
@@ -417,29 +418,49 @@ fn check_sets(cfg: &QStageConfig, support: &SupportSet, start: Option<&SupportSe
         ));
     }
     match (cfg.learner.conservative > 0.0, start) {
-        (true, None) => Err(Error::config(
-            "the conservative term is on (`q.learner.conservative` > 0) but no support set at the chunks' first states was given",
-            "build one with build_support(…, Anchor::Start, …); `skillrl run` does",
-        )),
-        (false, Some(_)) => Err(Error::config(
-            "a support set at the chunks' first states was given but the conservative term is off",
-            "set `q.learner.conservative` > 0, or pass none",
-        )),
-        (true, Some(set)) if set.anchor() != Anchor::Start || set.samples() != support.samples() || set.z_dim() != support.z_dim() => {
-            Err(Error::config(
+        (true, None) => {
+            return Err(Error::config(
+                "the conservative term is on (`q.learner.conservative` > 0) but no support set at the chunks' first states was given",
+                "build one with build_support(…, Anchor::Start, …); `skillrl run` does",
+            ));
+        }
+        (false, Some(_)) => {
+            return Err(Error::config(
+                "a support set at the chunks' first states was given but the conservative term is off",
+                "set `q.learner.conservative` > 0, or pass none",
+            ));
+        }
+        (true, Some(set)) if set.anchor() != Anchor::Start || set.z_dim() != support.z_dim() => {
+            return Err(Error::config(
                 format!(
-                    "the start-state support set has {} latents of {} dimensions per chunk (drawn at the {:?} states), the outcome set {} of {}",
-                    set.samples(),
+                    "the start-state support set holds {}-dimensional latents drawn at the {:?} states, the outcome set {}-dimensional ones",
                     set.z_dim(),
                     set.anchor(),
-                    support.samples(),
                     support.z_dim()
                 ),
                 regenerate,
-            ))
+            ));
         }
-        _ => Ok(()),
+        _ => {}
     }
+    // A set is part of the stage's config: one linked from a run of another `q.seed` would train
+    // a stage that its own config cannot reproduce.
+    for set in std::iter::once(support).chain(start) {
+        let seed = cfg.support_seed(set.anchor());
+        if set.seed() != seed || set.samples() != cfg.support.samples {
+            return Err(Error::config(
+                format!(
+                    "the support set at the {:?} states was drawn with seed {} and {} latents per chunk; this Q stage's config draws its sets with seed {seed} (from `q.seed`) and {} latents (`q.support.samples`)",
+                    set.anchor(),
+                    set.seed(),
+                    set.samples(),
+                    cfg.support.samples
+                ),
+                format!("{regenerate}, or train with the `q.seed` and `q.support` that drew them"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// A failed update as the stage reports it: the step, what the learner said, and where the

@@ -446,6 +446,11 @@ impl SupportSet {
         &self.key.source
     }
 
+    /// The seed chunk i's set was drawn from stream i of.
+    pub fn seed(&self) -> u64 {
+        self.key.seed
+    }
+
     /// The chunk state the set was drawn at.
     pub fn anchor(&self) -> Anchor {
         self.key.anchor

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The issue-5 measurement of the skill VAE's budget under LDCQ on maze2d: the cpu preset's run
-# (VAE 5,000 steps), then the same run with its VAE trained on to each budget of BUDGETS in turn
+# with the plain Q stage (VAE 5,000 steps; configs/study/plain-q.toml), then the same run with its VAE trained on to each budget of BUDGETS in turn
 # (configs/study/vae-<budget>.toml; 4x is 20,000 steps), each continuing the previous one's VAE
 # from its last step. For every VAE: LDCQ and LDCP (same VAE and prior) evaluated for 100
 # episodes (seed 100), and the Q stage (support sets + Q-learning) again for each Q seed of QSEEDS,
@@ -62,7 +62,7 @@ measure() { # RUNDIR: LDCQ and LDCP on its VAE and prior, then LDCQ with each ot
 }
 
 prev=runs/ldcq-$task-cpu-s$seed
-$bin run ldcq --task "$task" --preset cpu --seed "$seed"
+$bin run ldcq --task "$task" --preset cpu --seed "$seed" --config configs/study/plain-q.toml --out "$prev"
 measure "$prev"
 for budget in $budgets; do
   run=runs/ldcq-$task-cpu-vae-$budget-s$seed

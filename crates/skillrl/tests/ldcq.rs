@@ -342,9 +342,13 @@ fn conservative_q_stage_trains_on_start_state_sets() {
         ..cfg.clone()
     };
     assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut start), &reseeded, dir, &mut |_| {})).contains("seed"));
-    let mut more = reseeded.clone();
-    more.seed = cfg.seed;
-    more.support.samples += 1;
+    let more = QStageConfig {
+        support: SupportConfig {
+            samples: cfg.support.samples + 1,
+            ..cfg.support.clone()
+        },
+        ..cfg.clone()
+    };
     assert!(refused(train_q(&data, &vae, &mut outcome, Some(&mut start), &more, dir, &mut |_| {})).contains("latents per chunk"));
     assert!(!dir.join("state.json").exists(), "a refused stage wrote a checkpoint");
 }

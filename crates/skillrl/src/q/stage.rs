@@ -418,31 +418,25 @@ fn check_sets(cfg: &QStageConfig, support: &SupportSet, start: Option<&SupportSe
         ));
     }
     match (cfg.learner.conservative > 0.0, start) {
-        (true, None) => {
-            return Err(Error::config(
-                "the conservative term is on (`q.learner.conservative` > 0) but no support set at the chunks' first states was given",
-                "build one with build_support(…, Anchor::Start, …); `skillrl run` does",
-            ));
-        }
-        (false, Some(_)) => {
-            return Err(Error::config(
-                "a support set at the chunks' first states was given but the conservative term is off",
-                "set `q.learner.conservative` > 0, or pass none",
-            ));
-        }
-        (true, Some(set)) if set.anchor() != Anchor::Start || set.z_dim() != support.z_dim() => {
-            return Err(Error::config(
-                format!(
-                    "the start-state support set holds {}-dimensional latents drawn at the {:?} states, the outcome set {}-dimensional ones",
-                    set.z_dim(),
-                    set.anchor(),
-                    support.z_dim()
-                ),
-                regenerate,
-            ));
-        }
-        _ => {}
-    }
+        (true, None) => Err(Error::config(
+            "the conservative term is on (`q.learner.conservative` > 0) but no support set at the chunks' first states was given",
+            "build one with build_support(…, Anchor::Start, …); `skillrl run` does",
+        )),
+        (false, Some(_)) => Err(Error::config(
+            "a support set at the chunks' first states was given but the conservative term is off",
+            "set `q.learner.conservative` > 0, or pass none",
+        )),
+        (true, Some(set)) if set.anchor() != Anchor::Start || set.z_dim() != support.z_dim() => Err(Error::config(
+            format!(
+                "the start-state support set holds {}-dimensional latents drawn at the {:?} states, the outcome set {}-dimensional ones",
+                set.z_dim(),
+                set.anchor(),
+                support.z_dim()
+            ),
+            regenerate,
+        )),
+        _ => Ok(()),
+    }?;
     // A set is part of the stage's config: one linked from a run of another `q.seed` would train
     // a stage that its own config cannot reproduce.
     for set in std::iter::once(support).chain(start) {

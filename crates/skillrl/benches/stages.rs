@@ -8,6 +8,7 @@
 //! | `prior_step_b32`, `prior_step_b128` | diffusion-prior training step ([`PriorObjective`]) |
 //! | `sample_ddpm105`, `sample_ddim10` | 50 latents for each of 100 states ([`SupportSource`]) |
 //! | `q_step` | [`QLearner::update`], batch 128, 100 support latents, reference Q-net |
+//! | `q_step_cpu`, `q_step_cpu_conservative` | the `cpu` preset's update: the thesis' MLP Q-net, 16 support latents, without and with the conservative term (α = 0.1, 16 latents at each own state) (ours only) |
 //! | `policy_decision` | an LDCQ replanning step for 100 episodes ([`LdcqPolicy`]) |
 //! | `policy_decision_1` | the same for one episode: the latency of one decision |
 //! | `matmul_1024` | one 1024 × 1024 by 1024 × 1024 product (`nn::dense::matmul`): our products' best here |
@@ -45,12 +46,10 @@ use vae_setup::{ACT, BATCH, OBS, VaeStep};
 const SUPPORT: usize = 100;
 /// Encoded (state, latent) pairs the prior's batches are drawn from.
 const PAIRS: usize = 4096;
-/// Multiply-accumulates of the reference Q-net (reference-spec.md §5.1) per state: the state
-/// branch s → 256 → 256 and the state rows of the joint Linear 384 → 128.
-const Q_STATE_MACS: u64 = (OBS * 256 + 256 * 256 + 256 * 128) as u64;
-/// Per (state, latent) pair: the latent branch z → 128 → 128, the latent rows of the joint
-/// Linear, the tail 128 → 32 → 1.
-const Q_PAIR_MACS: u64 = (prior_setup::Z * 128 + 128 * 128 + 128 * 128 + 128 * 32 + 32) as u64;
+/// The `cpu` preset's Q-net (the default, the thesis' 4-layer MLP of width 128) and support
+/// latents per state (`configs/cpu-maze2d.toml`).
+const CPU_Q: QArch = QArch::Mlp { hidden: 128, layers: 4 };
+const CPU_SUPPORT: usize = 16;
 
 /// One call of a stage.
 type Call = Box<dyn FnMut()>;
@@ -61,13 +60,15 @@ struct Stage {
     flops: u64,
 }
 
-const STAGES: [&str; 10] = [
+const STAGES: [&str; 12] = [
     "vae_step",
     "prior_step_b32",
     "prior_step_b128",
     "sample_ddpm105",
     "sample_ddim10",
     "q_step",
+    "q_step_cpu",
+    "q_step_cpu_conservative",
     "policy_decision",
     "policy_decision_1",
     "matmul_1024",
@@ -90,7 +91,9 @@ fn build(name: &str) -> Stage {
         "prior_step_b128" => prior_step(128),
         "sample_ddpm105" => sample(SamplerConfig::default()),
         "sample_ddim10" => sample(PriorSampling::default().sampler),
-        "q_step" => q_step(),
+        "q_step" => q_step(QArch::Reference, SUPPORT, 0.0),
+        "q_step_cpu" => q_step(CPU_Q, CPU_SUPPORT, 0.0),
+        "q_step_cpu_conservative" => q_step(CPU_Q, CPU_SUPPORT, 0.1),
         "policy_decision" => policy_decision(STATES),
         "policy_decision_1" => policy_decision(1),
         "matmul_1024" => matmul(1024),
@@ -102,10 +105,28 @@ fn build(name: &str) -> Stage {
     }
 }
 
+/// Multiply-accumulates of a Q-net per state (the work [`QNet::forward_support`] does once per
+/// state) and per (state, latent) pair.
+///
+/// [`QNet::forward_support`]: skillrl::q::QNet::forward_support
+fn q_macs(arch: QArch) -> (u64, u64) {
+    let z = prior_setup::Z;
+    let (state, pair) = match arch {
+        // reference-spec.md §5.1. Per state: the state branch s → 256 → 256 and the state rows
+        // of the joint Linear 384 → 128. Per pair: the latent branch z → 128 → 128, the latent
+        // rows of the joint Linear, the tail 128 → 32 → 1.
+        QArch::Reference => (OBS * 256 + 256 * 256 + 256 * 128, z * 128 + 128 * 128 + 128 * 128 + 128 * 32 + 32),
+        // The joint Linear's state rows; its latent rows, the hidden layers and the output.
+        QArch::Mlp { hidden, layers } => (OBS * hidden, z * hidden + (layers - 2) * hidden * hidden + hidden),
+    };
+    (state as u64, pair as u64)
+}
+
 /// FLOPs of the Q-net on `b` states with `n` latents each, the state work once per state
 /// (`QNet::forward_support`; n = 1 is the plain `forward`).
-fn support_flops(b: usize, n: usize) -> u64 {
-    2 * (b as u64 * Q_STATE_MACS + (b * n) as u64 * Q_PAIR_MACS)
+fn support_flops(arch: QArch, b: usize, n: usize) -> u64 {
+    let (state, pair) = q_macs(arch);
+    2 * (b as u64 * state + (b * n) as u64 * pair)
 }
 
 fn prior_step(batch: usize) -> Stage {
@@ -158,37 +179,50 @@ fn sample(sampler: SamplerConfig) -> Stage {
     }
 }
 
-/// The learner config of the Q stages: defaults with the reference's two-branch Q-net.
-fn reference_q() -> QLearnerConfig {
+/// The learner config of the Q stages: defaults with the Q-net `arch` and conservative weight
+/// `alpha`.
+fn learner_config(arch: QArch, alpha: f64) -> QLearnerConfig {
     QLearnerConfig {
-        net: QNetConfig { arch: QArch::Reference },
+        net: QNetConfig { arch },
+        conservative: alpha,
         ..QLearnerConfig::default()
     }
 }
 
-fn q_step() -> Stage {
+/// A Q update on batch 128 with `support` latents per next state, and with the conservative
+/// term at weight `alpha` when it is above 0: the online nets then also score (and
+/// backpropagate through) `support` prior proposals at each own state.
+fn q_step(arch: QArch, support: usize, alpha: f64) -> Stage {
     let device = nn::device();
     let z = prior_setup::Z;
-    let mut learner = QLearner::new(&reference_q(), OBS, z, 0, &device).expect("a valid config");
+    let mut learner = QLearner::new(&learner_config(arch, alpha), OBS, z, 0, &device).expect("a valid config");
     let mut r = rng::seeded(4);
     let random = |r: &mut rng::Rng, n: usize| nn::to_vec(nn::standard_normal::<1>(r, [n], &device));
     let batch = QBatch {
         state_dim: OBS,
         z_dim: z,
-        n_support: SUPPORT,
+        n_support: support,
         states: random(&mut r, BATCH * OBS),
         latents: random(&mut r, BATCH * z),
         rewards: (0..BATCH).map(|_| r.random::<f32>()).collect(),
         discounts: vec![0.995; BATCH],
         dones: (0..BATCH).map(|_| r.random::<f64>() < 0.05).collect(),
         next_states: random(&mut r, BATCH * OBS),
-        support: random(&mut r, BATCH * SUPPORT * z),
-        start_support: Vec::new(),
+        support: random(&mut r, BATCH * support * z),
+        start_support: if alpha > 0.0 {
+            random(&mut r, BATCH * support * z)
+        } else {
+            Vec::new()
+        },
     };
     let weights = vec![1.0; BATCH];
+    // The online nets' training passes (forward and backward, 3× the forward's FLOPs) run on
+    // the batch's own latents and, with the term, on the proposals at the same states.
+    let proposals = if alpha > 0.0 { support_flops(arch, BATCH, support) } else { 0 };
+    let trained = support_flops(arch, BATCH, 1) + proposals;
     Stage {
         // Both target nets score the support sets; both online nets take a training step.
-        flops: 2 * support_flops(BATCH, SUPPORT) + 3 * 2 * support_flops(BATCH, 1),
+        flops: 2 * support_flops(arch, BATCH, support) + 3 * 2 * trained,
         call: Box::new(move || {
             learner.update(&batch, &weights).expect("a finite update");
         }),
@@ -200,7 +234,7 @@ fn policy_decision(episodes: usize) -> Stage {
     let device = nn::device();
     let vae_cfg = SkillVaeConfig::default();
     let vae = SkillVae::new(&vae_cfg, OBS, ACT, 0, &device).expect("a valid config");
-    let learner = QLearner::new(&reference_q(), OBS, vae_cfg.z_dim, 0, &device).expect("a valid config");
+    let learner = QLearner::new(&learner_config(QArch::Reference, 0.0), OBS, vae_cfg.z_dim, 0, &device).expect("a valid config");
     let sampling = PriorSampling::default();
     let prior = prior_setup::prior(&device);
     let evaluations = sampling.sampler.evaluations(prior.schedule());
@@ -224,7 +258,7 @@ fn policy_decision(episodes: usize) -> Stage {
     let mut actions = vec![0.0; episodes * ACT];
     Stage {
         flops: DenoiserMacs::reference().sample_flops(episodes, evaluations)
-            + 2 * support_flops(episodes, sampling.samples)
+            + 2 * support_flops(QArch::Reference, episodes, sampling.samples)
             + 2 * episodes as u64 * vae_setup::decoder_macs(&vae_cfg),
         call: Box::new(move || {
             // A fresh episode batch: its first step is a replanning step.

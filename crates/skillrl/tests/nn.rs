@@ -617,6 +617,106 @@ fn fused_norm_gelu_equals_the_composed_ops() {
     }
 }
 
+/// The LayerNorm–GELU op on the autodiff device (what training runs on flex) against burn's
+/// composed ops: values and the gradients of a weighted sum with respect to x, γ, β and the FiLM
+/// terms, with and without FiLM, one FiLM row for all or one per group, and inputs large enough
+/// to run on the pool in tasks of whole groups (a group of one row, as the denoiser trains;
+/// groups longer than a task; groups shorter than one).
+#[test]
+fn norm_gelu_op_matches_burns_values_and_gradients() {
+    use skillrl::nn::{LayerNorm, LayerNormConfig, norm_gelu};
+    let dev = device();
+    let randn = |seed: u64, shape: [usize; 3]| standard_normal(&mut skillrl::rng::seeded(seed), shape, &dev);
+    for (n, m, d, film_rows) in [
+        (3, 5, 7, 3),
+        (3, 5, 7, 1),
+        (700, 1, 128, 700),
+        (2, 700, 64, 2),
+        (40, 30, 100, 40),
+        (1, 1, 1, 1),
+    ] {
+        let mut norm = LayerNormConfig::new(d).init(&dev);
+        norm.gamma = Param::from_tensor(randn(20, [1, 1, d]).reshape([d]));
+        norm.beta = Some(Param::from_tensor(randn(21, [1, 1, d]).reshape([d])));
+        let x = randn(22, [n, m, d]).mul_scalar(3.0).require_grad();
+        let (scale, shift) = (
+            randn(23, [film_rows, 1, d]).require_grad(),
+            randn(24, [film_rows, 1, d]).require_grad(),
+        );
+        let weights = randn(25, [n, m, d]);
+        for with_film in [true, false] {
+            let film = with_film.then_some((&scale, &shift));
+            let run = |f: fn(Tensor<3>, &LayerNorm, Option<(&Tensor<3>, &Tensor<3>)>) -> Tensor<3>| {
+                let y = f(x.clone(), &norm, film);
+                let grads = (y.clone() * weights.clone()).sum().backward();
+                let grad = |t: Option<Tensor<1>>| to_vec(t.expect("tracked"));
+                let mut got = vec![to_vec(y), grad(x.grad(&grads).map(|g| g.reshape([-1])))];
+                got.push(grad(norm.gamma.val().grad(&grads)));
+                got.push(grad(norm.beta.as_ref().unwrap().val().grad(&grads)));
+                if with_film {
+                    got.extend([&scale, &shift].map(|t| grad(t.grad(&grads).map(|g| g.reshape([-1])))));
+                }
+                got
+            };
+            let (fused, composed) = (run(norm_gelu), run(norm_gelu::composed));
+            for (k, (a, b)) in fused.iter().zip(&composed).enumerate() {
+                // The gradients of γ, β and the FiLM terms sum up to n·m rows' terms.
+                let largest = b.iter().fold(1.0f32, |s, v| s.max(v.abs()));
+                let worst = a.iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max) / largest;
+                assert!(
+                    worst < 2e-5,
+                    "[{n}, {m}, {d}], {film_rows} FiLM rows, film {with_film}: output {k} off by {worst} of max(1, its largest {largest})"
+                );
+            }
+        }
+    }
+}
+
+/// The Linear op on the autodiff device (what every layer runs on flex) against burn's `linear`:
+/// values and the gradients of a weighted sum with respect to x, W and b, for ranks 2 and 3, with
+/// and without a bias, a weight read through a row slice (the Q-net's joint layer), and shapes
+/// for the direct kernel, for the gemm crate on the pool, and for the pooled bias sums.
+#[test]
+fn linear_op_matches_burns_values_and_gradients() {
+    use skillrl::nn::affine;
+    let dev = device();
+    let randn = |seed: u64, shape: [usize; 3]| standard_normal(&mut skillrl::rng::seeded(seed), shape, &dev);
+    for (n, m, d_in, d_out) in [(1, 1, 1, 1), (3, 5, 7, 9), (8, 30, 64, 128), (2, 1500, 200, 33), (2048, 1, 16, 1)] {
+        let x = randn(30, [n, m, d_in]).require_grad();
+        // The weight is rows 2.. of a larger tracked parameter, as the Q-net slices its joint layer.
+        let full = randn(31, [1, d_in + 2, d_out]).reshape([d_in + 2, d_out]).require_grad();
+        let bias = randn(32, [1, 1, d_out]).reshape([d_out]).require_grad();
+        let weights = randn(33, [n, m, d_out]);
+        for with_bias in [true, false] {
+            let run = |f: fn(Tensor<3>, Tensor<2>, Option<Tensor<1>>) -> Tensor<3>| {
+                let w = full.clone().narrow(0, 2, d_in);
+                let y = f(x.clone(), w, with_bias.then(|| bias.clone()));
+                let grads = (y.clone() * weights.clone()).sum().backward();
+                let mut got = vec![
+                    to_vec(y),
+                    to_vec(x.grad(&grads).unwrap().reshape([-1])),
+                    to_vec(full.grad(&grads).unwrap().reshape([-1])),
+                ];
+                if with_bias {
+                    got.push(to_vec(bias.grad(&grads).unwrap()));
+                }
+                got
+            };
+            let (ours, burns) = (run(affine), run(burn::tensor::module::linear));
+            for (k, (a, b)) in ours.iter().zip(&burns).enumerate() {
+                let largest = b.iter().fold(1.0f32, |s, v| s.max(v.abs()));
+                let worst = a.iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max) / largest;
+                assert!(
+                    worst < 1e-5,
+                    "[{n}, {m}, {d_in}] × [{d_in}, {d_out}], bias {with_bias}: output {k} off by {worst} of max(1, its largest {largest})"
+                );
+            }
+            // The slice's gradient lands on rows 2.., the rows above it get none.
+            assert!(ours[2][..2 * d_out].iter().all(|&g| g == 0.0));
+        }
+    }
+}
+
 /// Our GELU op (flex, with autodiff) against burn's `gelu`, which calls libm's erf: values and
 /// the gradient of a weighted sum, on a grid through both tails and on a tensor large enough to
 /// run on the pool. The derivative Φ(x) + x·φ(x) is also checked by hand at 0 and 1.

@@ -10,7 +10,7 @@ use proptest::prelude::*;
 use proptest::test_runner::RngSeed;
 use rand::RngExt;
 use skillrl::Error;
-use skillrl::nn::{self, Module, OptimConfig, named_params, tensor_from, to_vec};
+use skillrl::nn::{self, Module, OptimConfig, Schedule, named_params, tensor_from, to_vec};
 use skillrl::q::{
     HostQNet, PriorityKind, QArch, QBatch, QLearner, QLearnerConfig, QNet, QNetConfig, Replay, ReplayConfig, SumTree, TargetRule,
     support_targets,
@@ -398,8 +398,17 @@ fn one_chain_target_equals_the_hand_computation() {
 fn fitted_q_reaches_the_chains_fixed_point() {
     let dev = nn::device();
     let cfg = QLearnerConfig {
+        // At a constant rate Adam reaches the fixed point (within 1e-5 by 1,000 updates) and then
+        // jitters about it by up to 1e-2, its steps of about lr·m/√v staying near lr as the
+        // gradients vanish: where the 3,000th update landed depended on the build's rounding.
+        // Decayed to 1% of it, the jitter dies out.
         optim: OptimConfig {
             grad_clip_norm: Some(1.0),
+            schedule: Schedule::Cosine {
+                warmup_steps: 0,
+                total_steps: 3_000,
+                final_fraction: 0.01,
+            },
             ..OptimConfig::adam(3e-3)
         },
         polyak_tau: 0.05,
@@ -408,8 +417,6 @@ fn fitted_q_reaches_the_chains_fixed_point() {
     let mut learner = QLearner::new(&cfg, 3, 2, 5, &dev).unwrap();
     let batch = chain_batch();
     let mut last = None;
-    // 1,500 updates left the second net 0.02 short on one build and within 0.01 on another (a
-    // rounding change in the LayerNorm-GELU pass); by 3,000 both nets sit within 1e-4 of it.
     for _ in 0..3_000 {
         last = Some(learner.update(&batch, &[1.0; 4]).unwrap());
     }

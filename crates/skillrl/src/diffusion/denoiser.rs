@@ -139,8 +139,8 @@ impl Embedding {
     }
 
     fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let x = nn::norm_gelu(self.fc1.forward(x), &self.ln1, None);
-        nn::norm_gelu(self.fc2.forward(x), &self.ln2, None)
+        let x = nn::norm_gelu(nn::linear(&self.fc1, x), &self.ln1, None);
+        nn::norm_gelu(nn::linear(&self.fc2, x), &self.ln2, None)
     }
 }
 
@@ -166,19 +166,15 @@ impl ResBlock {
     /// The condition's share of fc1: LN(cond(e_c))·W_c + b, for `e_c` `[N, E]` → `[N, 1, d]`.
     fn condition_term(&self, e_c: Tensor<2>) -> Tensor<3> {
         let d = self.width();
-        let c = self.norm.forward(self.cond.forward(e_c));
+        let c = self.norm.forward(nn::linear(&self.cond, e_c));
         let w_c = self.fc1.weight.val().narrow(0, d, d);
-        let mut term = c.matmul(w_c);
-        if let Some(b) = &self.fc1.bias {
-            term = term + b.val().unsqueeze_dim(0);
-        }
-        term.unsqueeze_dim(1)
+        nn::affine(c, w_c, self.fc1.bias.as_ref().map(|b| b.val())).unsqueeze_dim(1)
     }
 
     /// (1 + scale, shift) for `e_t` `[K, E]` (K = 1 or one per condition row) → two `[K, 1, d]`.
     fn time_terms(&self, e_t: Tensor<2>) -> (Tensor<3>, Tensor<3>) {
         let d = self.width();
-        let film = self.film.forward(e_t);
+        let film = nn::linear(&self.film, e_t);
         let scale = film.clone().narrow(1, 0, d).add_scalar(1.0).unsqueeze_dim(1);
         let shift = film.narrow(1, d, d).unsqueeze_dim(1);
         (scale, shift)
@@ -186,9 +182,13 @@ impl ResBlock {
 
     fn forward(&self, x: Tensor<3>, cond: &Tensor<3>, time: &(Tensor<3>, Tensor<3>)) -> Tensor<3> {
         let d = self.width();
-        let w_x = self.fc1.weight.val().narrow(0, 0, d).unsqueeze_dim(0);
-        let h = nn::norm_gelu(x.clone().matmul(w_x) + cond.clone(), &self.norm, Some((&time.0, &time.1)));
-        let h = nn::norm_gelu(self.fc2.forward(h), &self.norm, None);
+        let w_x = self.fc1.weight.val().narrow(0, 0, d);
+        let h = nn::norm_gelu(
+            nn::affine(x.clone(), w_x, None) + cond.clone(),
+            &self.norm,
+            Some((&time.0, &time.1)),
+        );
+        let h = nn::norm_gelu(nn::linear(&self.fc2, h), &self.norm, None);
         h + x
     }
 }
@@ -278,9 +278,9 @@ impl Denoiser {
     pub fn forward(&self, z_t: Tensor<3>, cond: &Condition, time: &Time) -> Tensor<3> {
         let levels = self.down.len() + 1;
         let run = |i: usize, x: Tensor<3>| self.blocks[i].forward(x, &cond.terms[i], &time.terms[i]);
-        let level = |i: usize, linear: &Linear, x: Tensor<3>| nn::norm_gelu(linear.forward(x), &self.level_norms[i], None);
+        let level = |i: usize, linear: &Linear, x: Tensor<3>| nn::norm_gelu(nn::linear(linear, x), &self.level_norms[i], None);
 
-        let x0 = self.input.forward(z_t);
+        let x0 = nn::linear(&self.input, z_t);
         let mut skips = vec![run(0, x0.clone())];
         for i in 1..levels {
             let x = level(i, &self.down[i - 1], skips[i - 1].clone());
@@ -291,7 +291,7 @@ impl Denoiser {
             u = run(levels + k, level(i, &self.up[i], u) + skips[i].clone());
         }
         let u = run(2 * levels - 1, u + x0);
-        self.output.forward(u)
+        nn::linear(&self.output, u)
     }
 
     /// The plain training-time call: one latent per condition row, each at its own step.

@@ -18,6 +18,16 @@ pub fn gelu<const FMA: bool>(u: f32) -> f32 {
     0.5 * u * (1.0 + erf::<FMA>(u * std::f32::consts::FRAC_1_SQRT_2))
 }
 
+/// GELU′(u) = Φ(u) + u·φ(u), with the erf and exp below: the backward pass of GELU
+/// ([`super::gelu`]) and of the LayerNorm–GELU op ([`super::norm_gelu`]).
+#[inline(always)]
+pub fn gelu_derivative<const FMA: bool>(u: f32) -> f32 {
+    let cdf = 0.5 * (1.0 + erf::<FMA>(u * std::f32::consts::FRAC_1_SQRT_2));
+    // 1/√(2π)
+    let pdf = 0.398_942_3 * exp(-0.5 * u * u);
+    cdf + u * pdf
+}
+
 /// erf by Abramowitz & Stegun 7.1.28: erf x = 1 − (1 + a₁x + … + a₆x⁶)⁻¹⁶ for x ≥ 0, |error|
 /// ≤ 3e-7 in exact arithmetic. In f32 the 16th power takes 16 roundings' worth of error, up to
 /// 1.9e-6 in erf near 0, where GELU multiplies it by u ≈ 0: GELU's own error stays below 9e-7,

@@ -10,7 +10,8 @@ pub fn runs_on_flex(device: &Device) -> bool {
     matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
 }
 
-/// Whether tensors on `device` run on flex without autodiff, where our inference-only ops apply.
+/// Whether tensors on `device` run on flex without autodiff, where the host passes apply (and
+/// burn's products, which they reproduce).
 pub fn runs_on_flex_without_autodiff(device: &Device) -> bool {
     matches!(device.as_dispatch(), DispatchDevice::Flex(_))
 }

@@ -20,7 +20,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
-use super::fastmath::{erf, exp, gelu as gelu_of};
+use super::fastmath::{gelu as gelu_of, gelu_derivative};
 use super::flex::{dense, runs_on_flex, slice, tensor as flex_tensor};
 
 /// Elements per rayon task; smaller tensors are computed on the calling thread (about what
@@ -130,17 +130,8 @@ fn elementwise<const FMA: bool>(x: &[f32], grad: Option<&[f32]>, out: &mut [f32]
             .iter_mut()
             .zip(x)
             .zip(grad)
-            .for_each(|((dx, &x), &g)| *dx = g * derivative::<FMA>(x)),
+            .for_each(|((dx, &x), &g)| *dx = g * gelu_derivative::<FMA>(x)),
     }
-}
-
-/// GELU′(x) = Φ(x) + x·φ(x).
-#[inline(always)]
-fn derivative<const FMA: bool>(x: f32) -> f32 {
-    let cdf = 0.5 * (1.0 + erf::<FMA>(x * std::f32::consts::FRAC_1_SQRT_2));
-    // 1/√(2π)
-    let pdf = 0.398_942_3 * exp(-0.5 * x * x);
-    cdf + x * pdf
 }
 
 #[cfg(test)]

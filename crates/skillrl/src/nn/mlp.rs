@@ -124,7 +124,7 @@ impl Mlp {
         let last = self.layers.len() - 1;
         let mut x = x;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(x);
+            x = super::linear(layer, x);
             if i < last {
                 x = match (self.norms.get(i), self.activation) {
                     (Some(norm), Activation::Gelu) => super::norm_gelu(x, norm, None),

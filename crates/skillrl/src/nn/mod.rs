@@ -11,7 +11,7 @@
 //! Where profiles showed flex's composed kernels far from this CPU's speed, our own operations
 //! replace them, registered through burn's backend-extension mechanism: a whole GRU direction
 //! with a hand-written backward pass ([`gru_kernel`]), GELU with its backward pass ([`mod@gelu`]),
-//! and the inference-only LayerNorm–GELU pass ([`mod@norm_gelu`]); their elementwise functions
+//! and the LayerNorm–GELU block with its backward pass ([`mod@norm_gelu`]); their elementwise functions
 //! (exp, erf) are [`fastmath`]'s. They run wherever the device is flex ([`flex::runs_on_flex`]);
 //! other backends keep burn's ops, and the tests check ours against them. For whole-network
 //! inference passes on the host, [`frozen`] copies trained layers into plain arrays.
@@ -38,6 +38,7 @@ pub mod gaussian_mlp;
 pub mod gelu;
 pub mod gru;
 pub mod gru_kernel;
+pub mod linear;
 pub mod mlp;
 pub mod norm_gelu;
 pub mod optim;
@@ -57,6 +58,7 @@ pub use gaussian::{DiagGaussian, GaussianHead, GaussianHeadConfig, kl};
 pub use gaussian_mlp::{GaussianMlp, GaussianMlpConfig};
 pub use gelu::gelu;
 pub use gru::{Gru, GruConfig};
+pub use linear::{affine, linear};
 pub use mlp::{Activation, Mlp, MlpConfig};
 pub use norm_gelu::norm_gelu;
 pub use optim::{Ema, OptimConfig, OptimKind, Optimizer, Schedule, StepStats, clip_grad_norm, grad_norm};

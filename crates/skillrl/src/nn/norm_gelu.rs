@@ -1,6 +1,6 @@
-//! GELU(LayerNorm(x) · scale + shift) as one pass over the rows, for inference on flex: the
-//! denoiser's block (LayerNorm, FiLM, GELU), and every LayerNorm–GELU pair without FiLM (the
-//! denoiser's embeddings, the Q-nets, LayerNorm MLPs).
+//! GELU(LayerNorm(x) · scale + shift) as one op on flex, forward and backward: the denoiser's
+//! block (LayerNorm, FiLM, GELU), and every LayerNorm–GELU pair without FiLM (the denoiser's
+//! embeddings, the Q-nets, LayerNorm MLPs).
 //!
 //! # Why
 //!
@@ -11,21 +11,28 @@
 //! Abramowitz & Stegun 7.1.28 (GELU within 1e-6 of the exact function, see
 //! [`super::fastmath::erf`]) sweeps a few KiB of rows at a time, while they are in L1.
 //!
-//! Sampling (decisions, support sets, figures) and the Q targets run off autodiff, so the fused
-//! pass has no backward: [`norm_gelu`] uses it only for tensors on flex without autodiff.
-//! Training takes burn's LayerNorm and FiLM broadcasts followed by [`super::gelu`] (on flex our
-//! own differentiable sweep, with the same erf); other backends take burn's ops throughout
-//! ([`composed`], which the tests compare both paths with).
+//! In training the composed block was worse still: burn's LayerNorm is about ten autodiff ops
+//! (moments, centring, division, both affine maps), each a single-threaded flex kernel with an
+//! output of its own, and their backward passes as many again; with the conservative Q term's
+//! proposals on the graph they took about half of a Q update. On the autodiff device the op's
+//! forward pass is the inference pass (so training and acting compute the same values), and its
+//! backward pass computes every gradient in one sweep per row, from the moments recomputed from
+//! x. Other backends take burn's ops throughout ([`composed`], which the tests compare both
+//! passes and the gradients with).
 
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Backend, Dispatch, ExtensionType, Flex, TensorMetadata, backend_extension};
+use burn::backend::{Autodiff, Backend, Dispatch, ExtensionType, Flex, TensorMetadata, backend_extension};
 use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
 use super::LayerNorm;
-use super::fastmath::{gelu, madd};
-use super::flex::{dense, runs_on_flex_without_autodiff, slice, tensor as flex_tensor};
+use super::fastmath::{gelu, gelu_derivative, madd};
+use super::flex::{dense, runs_on_flex, slice, tensor as flex_tensor};
 
 /// burn's LayerNorm ε (`LayerNormConfig`'s default, which every norm in skillrl uses).
 const EPSILON: f32 = 1e-5;
@@ -42,7 +49,7 @@ const ROWS_PER_TASK: usize = 64;
 /// with `x` `[N, M, d]` and K ∈ {1, N} (row n of x uses FiLM row n, or row 0 for all): the
 /// denoiser's broadcast. Without `film`, GELU(LN(x)).
 pub fn norm_gelu<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&Tensor<3>, &Tensor<3>)>) -> Tensor<D> {
-    if !runs_on_flex_without_autodiff(&x.device()) {
+    if !runs_on_flex(&x.device()) {
         return normed(x, norm, film, super::gelu);
     }
     let dims = x.dims();
@@ -72,8 +79,8 @@ pub fn composed<const D: usize>(x: Tensor<D>, norm: &LayerNorm, film: Option<(&T
     normed(x, norm, film, activation::gelu)
 }
 
-/// `gelu`(LN(x)·scale + shift) from burn's LayerNorm and broadcasts: the training path with
-/// [`super::gelu`] (differentiable, on flex our own sweep), the tests' reference with burn's.
+/// `gelu`(LN(x)·scale + shift) from burn's LayerNorm and broadcasts: the path off flex with
+/// [`super::gelu`], the tests' reference with burn's.
 fn normed<const D: usize>(
     x: Tensor<D>,
     norm: &LayerNorm,
@@ -108,8 +115,8 @@ pub struct NormGeluInputs<B: Backend> {
     pub shift: FloatTensor<B>,
 }
 
-/// The fused pass, on flex (inference only: see the module docs).
-#[backend_extension(Flex)]
+/// The fused pass, on flex with and without autodiff.
+#[backend_extension(Flex, Autodiff)]
 pub trait NormGeluBackend: Backend {
     /// GELU(LN(x)·scale + shift), with `film_rows` FiLM rows over equal groups of x's rows
     /// (0: GELU(LN(x)), `scale` and `shift` unread).
@@ -123,6 +130,58 @@ impl NormGeluBackend for Flex {
         let film = (film_rows > 0).then(|| ([slice(&scale), slice(&shift)], film_rows));
         let out = forward(slice(&x), d, [slice(&gamma), slice(&beta)], film);
         flex_tensor(out, [rows, d])
+    }
+}
+
+/// What the backward step keeps: the op's operands (handles, not copies). The moments are
+/// computed again from `x` rather than kept, which costs one more sweep of the rows and keeps
+/// nothing `[R, d]`-sized beyond the input that the graph holds anyway.
+#[derive(Clone, Debug)]
+struct NormGeluState {
+    operands: [FlexTensor; 5],
+    film_rows: usize,
+}
+
+#[derive(Debug)]
+struct NormGeluBackward;
+
+impl Backward<Flex, 5> for NormGeluBackward {
+    type State = NormGeluState;
+
+    fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let dy = dense(grads.consume::<Flex>(&ops.node));
+        let NormGeluState { operands, film_rows } = ops.state;
+        let [x, gamma, beta, scale, shift] = operands.each_ref().map(slice);
+        let d = gamma.len();
+        let film = (film_rows > 0).then_some(([scale, shift], film_rows));
+        let g = backward(x, slice(&dy), d, [gamma, beta], film);
+        let mut values = [g.x, g.gamma, g.beta, g.scale, g.shift].into_iter();
+        let shapes = operands.each_ref().map(|t| t.shape());
+        // Without FiLM the last two slots hold γ and β again (see `norm_gelu`): no gradients.
+        let slots = if film_rows > 0 { 5 } else { 3 };
+        for (parent, shape) in ops.parents.iter().zip(shapes).take(slots) {
+            let values = values.next().expect("a gradient per operand");
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, flex_tensor(values, shape));
+            }
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> NormGeluBackend for Autodiff<Flex, C> {
+    fn norm_gelu(p: NormGeluInputs<Self>, film_rows: usize) -> FloatTensor<Self> {
+        let nodes = [p.x.node(), p.gamma.node(), p.beta.node(), p.scale.node(), p.shift.node()];
+        let operands = [p.x, p.gamma, p.beta, p.scale, p.shift].map(|t| dense(t.into_primitive()));
+        let [rows, d] = operands[0].shape().dims();
+        let out = {
+            let [x, gamma, beta, scale, shift] = operands.each_ref().map(slice);
+            let film = (film_rows > 0).then_some(([scale, shift], film_rows));
+            flex_tensor(forward(x, d, [gamma, beta], film), [rows, d])
+        };
+        match NormGeluBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(NormGeluState { operands, film_rows }, out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
     }
 }
 
@@ -151,6 +210,189 @@ pub fn forward(x: &[f32], d: usize, norm: [&[f32]; 2], film: Option<([&[f32]; 2]
             .for_each(|(task, y)| rows_pass(task * ROWS_PER_TASK, y));
     }
     out
+}
+
+/// The gradients of [`forward`]'s output with respect to its operands (`scale` and `shift`
+/// empty without FiLM).
+struct Grads {
+    x: Vec<f32>,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+}
+
+/// The gradients of y = GELU(LN(x)·scale + shift) given `dy` = ∂L/∂y, for [`forward`]'s
+/// operands.
+///
+/// With x̂ = (x − μ)·r, r = 1/√(σ² + ε), h = x̂·γ + β and u = h·scale + shift: ∂u = dy·GELU′(u);
+/// ∂scale = Σ ∂u·h and ∂shift = Σ ∂u over the rows of the FiLM row's group; ∂h = ∂u·scale;
+/// ∂γ = Σ ∂h·x̂ and ∂β = Σ ∂h over all rows; and per row, with g = ∂h·γ,
+/// ∂x = r·(g − mean(g) − x̂·mean(g·x̂)).
+fn backward(x: &[f32], dy: &[f32], d: usize, norm: [&[f32]; 2], film: Option<([&[f32]; 2], usize)>) -> Grads {
+    let rows = x.len() / d;
+    let groups = film.map_or(0, |(_, k)| k);
+    // Rows per FiLM row; without FiLM there is nothing to sum per group, and a group is a row.
+    let group = rows.checked_div(groups).unwrap_or(1);
+    // A task holds whole groups, so that it alone writes its groups' FiLM gradients.
+    let task_rows = if x.len() < PARALLEL_ELEMENTS {
+        rows
+    } else {
+        ROWS_PER_TASK.div_ceil(group) * group
+    };
+    let task_groups = task_rows / group;
+    let mut dx = vec![0.0f32; x.len()];
+    let [mut dscale, mut dshift] = [vec![0.0f32; groups * d], vec![0.0f32; groups * d]];
+    // Task t's rows, with its groups' FiLM rows: its partial sums of ∂γ and ∂β, `[2d]`.
+    let task = |t: usize, dx: &mut [f32], dfilm: Option<[&mut [f32]; 2]>| -> Vec<f32> {
+        let span = t * task_rows * d..t * task_rows * d + dx.len();
+        let film = film.map(|([scale, shift], _)| {
+            let own = t * task_groups * d..((t + 1) * task_groups).min(groups) * d;
+            [&scale[own.clone()], &shift[own]]
+        });
+        let mut dnorm = vec![0.0f32; 2 * d];
+        let input = RowsIn {
+            x: &x[span.clone()],
+            dy: &dy[span],
+            d,
+            norm,
+            film: film.map(|f| (f, group)),
+        };
+        let out = RowsOut {
+            dx,
+            dfilm,
+            dnorm: &mut dnorm,
+        };
+        backward_rows(input, out);
+        dnorm
+    };
+    let partials: Vec<Vec<f32>> = if task_rows >= rows {
+        vec![task(0, &mut dx, film.map(|_| [&mut dscale[..], &mut dshift[..]]))]
+    } else if film.is_some() {
+        let chunk = task_groups * d;
+        dx.par_chunks_mut(task_rows * d)
+            .zip(dscale.par_chunks_mut(chunk).zip(dshift.par_chunks_mut(chunk)))
+            .enumerate()
+            .map(|(t, (dx, (ds, dt)))| task(t, dx, Some([ds, dt])))
+            .collect()
+    } else {
+        dx.par_chunks_mut(task_rows * d)
+            .enumerate()
+            .map(|(t, dx)| task(t, dx, None))
+            .collect()
+    };
+    let mut dnorm = vec![0.0f32; 2 * d];
+    for partial in &partials {
+        dnorm.iter_mut().zip(partial).for_each(|(a, b)| *a += b);
+    }
+    let dbeta = dnorm.split_off(d);
+    Grads {
+        x: dx,
+        gamma: dnorm,
+        beta: dbeta,
+        scale: dscale,
+        shift: dshift,
+    }
+}
+
+/// The operands of [`backward`] for a run of consecutive rows: `film` holds the FiLM rows of
+/// the run's groups (numbered from 0) and the group length.
+#[derive(Clone, Copy)]
+struct RowsIn<'a> {
+    x: &'a [f32],
+    dy: &'a [f32],
+    d: usize,
+    norm: [&'a [f32]; 2],
+    film: Option<([&'a [f32]; 2], usize)>,
+}
+
+/// What [`backward_rows`] writes for a run of rows: ∂x, and added into them the run's groups'
+/// FiLM gradients and ∂γ ‖ ∂β (`[2d]`).
+struct RowsOut<'a> {
+    dx: &'a mut [f32],
+    dfilm: Option<[&'a mut [f32]; 2]>,
+    dnorm: &'a mut [f32],
+}
+
+/// [`backward`] of a run of rows, compiled for the widest vectors the CPU has.
+fn backward_rows(input: RowsIn, out: RowsOut) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, all the copy is compiled for.
+            return unsafe { backward_rows_avx512(input, out) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: as above, for AVX2 and FMA.
+            return unsafe { backward_rows_avx2(input, out) };
+        }
+    }
+    backward_rows_of::<false>(input, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn backward_rows_avx512(input: RowsIn, out: RowsOut) {
+    backward_rows_of::<true>(input, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn backward_rows_avx2(input: RowsIn, out: RowsOut) {
+    backward_rows_of::<true>(input, out);
+}
+
+/// The row loop of [`backward_rows`], in portable code written to vectorise.
+#[inline(always)]
+fn backward_rows_of<const FMA: bool>(input: RowsIn, out: RowsOut) {
+    let RowsIn {
+        x,
+        dy,
+        d,
+        norm: [gamma, beta],
+        film,
+    } = input;
+    let RowsOut { dx, mut dfilm, dnorm } = out;
+    let (dgamma, dbeta) = dnorm.split_at_mut(d);
+    let n = d as f32;
+    let rows = x.chunks_exact(d).zip(dy.chunks_exact(d)).zip(dx.chunks_exact_mut(d));
+    for (i, ((x, dy), dx)) in rows.enumerate() {
+        let mean = lane_sum(x, |v| v) / n;
+        let var = lane_sum(x, |v| (v - mean) * (v - mean)) / n;
+        let inv = 1.0 / (var + EPSILON).sqrt();
+        let xh = |v: f32| (v - mean) * inv;
+        // `dx` holds ∂h, then ∂x̂, then ∂x.
+        match (film, dfilm.as_mut()) {
+            (Some(([scale, shift], group)), Some([dscale, dshift])) => {
+                let k = i / group * d..(i / group + 1) * d;
+                let film = scale[k.clone()].iter().zip(&shift[k.clone()]);
+                let dfilm = dscale[k.clone()].iter_mut().zip(&mut dshift[k]);
+                let terms = dx.iter_mut().zip(x).zip(dy).zip(gamma.iter().zip(beta)).zip(film).zip(dfilm);
+                for (((((dh, &x), &dy), (&g, &b)), (&s, &t)), (ds, dt)) in terms {
+                    let h = madd::<FMA>(xh(x), g, b);
+                    let du = dy * gelu_derivative::<FMA>(madd::<FMA>(h, s, t));
+                    *ds += du * h;
+                    *dt += du;
+                    *dh = du * s;
+                }
+            }
+            _ => {
+                for (((dh, &x), &dy), (&g, &b)) in dx.iter_mut().zip(x).zip(dy).zip(gamma.iter().zip(beta)) {
+                    *dh = dy * gelu_derivative::<FMA>(madd::<FMA>(xh(x), g, b));
+                }
+            }
+        }
+        for (((dh, &x), &g), (dg, db)) in dx.iter_mut().zip(x).zip(gamma).zip(dgamma.iter_mut().zip(dbeta.iter_mut())) {
+            *dg += *dh * xh(x);
+            *db += *dh;
+            *dh *= g;
+        }
+        let mean_g = lane_sum(dx, |v| v) / n;
+        let mean_gx = lane_sum_of_products(dx, x, |g, v| g * xh(v)) / n;
+        for (dx, &x) in dx.iter_mut().zip(x) {
+            *dx = inv * (*dx - mean_g - xh(x) * mean_gx);
+        }
+    }
 }
 
 /// `y`'s `d`-wide rows, numbered from `first`, cut into runs that each stay within one group of
@@ -270,6 +512,20 @@ fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     for chunk in chunks {
         for (a, &v) in acc.iter_mut().zip(chunk) {
             *a += f(v);
+        }
+    }
+    acc.iter().sum::<f32>() + rest
+}
+
+/// Σ f(aᵢ, bᵢ) over 16 independent partial sums, as [`lane_sum`].
+#[inline(always)]
+fn lane_sum_of_products(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let (chunks_a, chunks_b) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let rest: f32 = chunks_a.remainder().iter().zip(chunks_b.remainder()).map(|(&a, &b)| f(a, b)).sum();
+    for (ca, cb) in chunks_a.zip(chunks_b) {
+        for ((s, &a), &b) in acc.iter_mut().zip(ca).zip(cb) {
+            *s += f(a, b);
         }
     }
     acc.iter().sum::<f32>() + rest

@@ -234,7 +234,7 @@ impl QNet {
             self.z_dim
         );
         let x = Tensor::cat(vec![self.encode_state(states), self.encode_latent(z)], 1);
-        self.head(self.joint.forward(x)).reshape([b])
+        self.head(nn::linear(&self.joint, x)).reshape([b])
     }
 
     /// Q(s_i, z_ik) for states `[B, S]` and a support set of n latents per state `[B, n, Z]`,
@@ -256,14 +256,10 @@ impl QNet {
         );
         let w = self.joint.weight.val();
         let [rows, hidden] = w.dims();
-        let mut per_state = self.encode_state(states).matmul(w.clone().narrow(0, 0, self.state_width));
-        if let Some(bias) = &self.joint.bias {
-            per_state = per_state + bias.val().unsqueeze::<2>();
-        }
+        let bias = self.joint.bias.as_ref().map(|b| b.val());
+        let per_state = nn::affine(self.encode_state(states), w.clone().narrow(0, 0, self.state_width), bias);
         let latents = self.encode_latent(support.reshape([b * n, zd]));
-        let per_pair = latents
-            .matmul(w.narrow(0, self.state_width, rows - self.state_width))
-            .reshape([b, n, hidden]);
+        let per_pair = nn::affine(latents, w.narrow(0, self.state_width, rows - self.state_width), None).reshape([b, n, hidden]);
         let x = per_pair + per_state.unsqueeze_dim::<3>(1);
         self.head(x).reshape([b, n])
     }

@@ -131,9 +131,9 @@ struct RunArgs {
 #[derive(Args)]
 struct RunSource {
     /// A shipped preset: `default` (the reference's architecture and per-step settings; for LDCQ
-    /// on maze2d-large about 4.5 hours on 2 cores), `cpu` (about half an hour there, most of it
-    /// the conservative Q stage) or `quick` (minutes) [default: default, unless --config is given
-    /// alone].
+    /// on maze2d-large about 4.5 hours on 2 cores), `cpu` (about 20 minutes there on idle cores,
+    /// a third of it the VAE and a third the conservative Q stage) or `quick` (minutes) [default:
+    /// default, unless --config is given alone].
     #[arg(long)]
     preset: Option<String>,
     /// A TOML file with the run's settings (any section of a run's config.toml): over --preset if

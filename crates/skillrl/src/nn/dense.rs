@@ -82,6 +82,18 @@ pub fn matmul_bias(dst: &mut [f32], a: Mat, b: Mat, bias: &[f32]) {
     product(dst, a, b, Epilogue::Bias(bias));
 }
 
+/// Sums of the columns of a row-major matrix `width` wide, row after row (the bias gradients of
+/// the GRU kernel and of the Linear op).
+pub fn column_sums(m: &[f32], width: usize) -> Vec<f32> {
+    let mut sums = vec![0.0f32; width];
+    for row in m.chunks_exact(width) {
+        for (s, v) in sums.iter_mut().zip(row) {
+            *s += v;
+        }
+    }
+    sums
+}
+
 /// Every product's one implementation: the direct kernel where it fits, else the gemm crate.
 fn product(dst: &mut [f32], a: Mat, b: Mat, epilogue: Epilogue) {
     assert_eq!(a.cols, b.rows, "matmul: inner dimensions differ");

@@ -35,7 +35,7 @@ use burn::tensor::Tensor;
 use rayon::prelude::*;
 use std::sync::Arc;
 
-use super::dense::{Mat, matmul};
+use super::dense::{Mat, column_sums, matmul};
 use super::fastmath::exp;
 use super::flex::{dense, slice, tensor as flex_tensor};
 
@@ -335,17 +335,6 @@ fn gates_backward(
             dh_prev[j] = g * z;
         }
     }
-}
-
-/// Sums of the columns of a row-major matrix `width` wide.
-fn column_sums(m: &[f32], width: usize) -> Vec<f32> {
-    let mut sums = vec![0.0f32; width];
-    for row in m.chunks_exact(width) {
-        for (s, v) in sums.iter_mut().zip(row) {
-            *s += v;
-        }
-    }
-    sums
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ use burn::tensor::Tensor;
 use rayon::prelude::*;
 
 use super::Linear;
-use super::dense::{Mat, matmul, matmul_bias};
+use super::dense::{Mat, column_sums, matmul, matmul_bias};
 use super::flex::{dense, runs_on_flex, runs_on_flex_without_autodiff, slice, tensor as flex_tensor};
 
 /// Rows per task of the bias gradient's column sums when the gradient is large (below
@@ -142,7 +142,7 @@ impl Backward<Flex, 3> for LinearBackward {
             grads.register::<Flex>(id, flex_tensor(dw, [d_in, d_out]));
         }
         if let (true, Some(id)) = (has_bias, pb) {
-            grads.register::<Flex>(id, flex_tensor(column_sums(dy, d_out), [d_out]));
+            grads.register::<Flex>(id, flex_tensor(bias_gradient(dy, d_out), [d_out]));
         }
     }
 }
@@ -159,20 +159,13 @@ impl<C: CheckpointStrategy> LinearBackend for Autodiff<Flex, C> {
     }
 }
 
-/// The sums of the `width`-wide rows of `m`, column by column: on the pool in blocks of
-/// [`SUM_ROWS`] rows when there are many, each block summed row after row.
-fn column_sums(m: &[f32], width: usize) -> Vec<f32> {
-    let add_rows = |block: &[f32]| {
-        let mut acc = vec![0.0f32; width];
-        for row in block.chunks_exact(width) {
-            acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
-        }
-        acc
-    };
-    if m.len() < 2 * SUM_ROWS * width {
-        return add_rows(m);
+/// The column sums of the `width`-wide rows of `dy` (the bias gradient): on the pool in blocks
+/// of [`SUM_ROWS`] rows when there are many, each block summed row after row.
+fn bias_gradient(dy: &[f32], width: usize) -> Vec<f32> {
+    if dy.len() < 2 * SUM_ROWS * width {
+        return column_sums(dy, width);
     }
-    let partials: Vec<Vec<f32>> = m.par_chunks(SUM_ROWS * width).map(add_rows).collect();
+    let partials: Vec<Vec<f32>> = dy.par_chunks(SUM_ROWS * width).map(|block| column_sums(block, width)).collect();
     let mut sums = vec![0.0f32; width];
     for partial in &partials {
         sums.iter_mut().zip(partial).for_each(|(a, v)| *a += v);

@@ -82,8 +82,8 @@ pub fn matmul_bias(dst: &mut [f32], a: Mat, b: Mat, bias: &[f32]) {
     product(dst, a, b, Epilogue::Bias(bias));
 }
 
-/// Sums of the columns of a row-major matrix `width` wide, row after row (the bias gradients of
-/// the GRU kernel and of the Linear op).
+/// Sums of the columns of a row-major matrix `width` wide, row after row: the bias gradients of
+/// the GRU kernel and the Linear op, and the sums of the pooled ops' per-task partials.
 pub fn column_sums(m: &[f32], width: usize) -> Vec<f32> {
     let mut sums = vec![0.0f32; width];
     for row in m.chunks_exact(width) {

@@ -166,9 +166,5 @@ fn bias_gradient(dy: &[f32], width: usize) -> Vec<f32> {
         return column_sums(dy, width);
     }
     let partials: Vec<Vec<f32>> = dy.par_chunks(SUM_ROWS * width).map(|block| column_sums(block, width)).collect();
-    let mut sums = vec![0.0f32; width];
-    for partial in &partials {
-        sums.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
-    }
-    sums
+    column_sums(&partials.concat(), width)
 }

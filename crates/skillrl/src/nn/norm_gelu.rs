@@ -31,6 +31,7 @@ use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
 use super::LayerNorm;
+use super::dense::column_sums;
 use super::fastmath::{gelu, gelu_derivative, madd};
 use super::flex::{dense, runs_on_flex, slice, tensor as flex_tensor};
 
@@ -281,10 +282,7 @@ fn backward(x: &[f32], dy: &[f32], d: usize, norm: [&[f32]; 2], film: Option<([&
             .map(|(t, dx)| task(t, dx, None))
             .collect()
     };
-    let mut dnorm = vec![0.0f32; 2 * d];
-    for partial in &partials {
-        dnorm.iter_mut().zip(partial).for_each(|(a, b)| *a += b);
-    }
+    let mut dnorm = column_sums(&partials.concat(), 2 * d);
     let dbeta = dnorm.split_off(d);
     Grads {
         x: dx,

@@ -279,3 +279,33 @@ fn diffusion_policies_are_independent_of_the_batch() {
         }
     }
 }
+
+/// One state's latents from a sampler without ancestral noise, which a pool of several threads
+/// samples in parts side by side, are the latents of a one-thread pool, bit for bit; the DDPM
+/// sampler, which draws ancestral noise, keeps one part and its own stream.
+#[test]
+fn one_states_latents_do_not_depend_on_the_thread_count() {
+    let prior = untrained_prior(GoalKind::None);
+    let state = nn::tensor_from(&[0.1, 0.2, 0.3], [1, 3], &nn::device());
+    let ddim = PriorSampling::default().sampler;
+    let dpm = SamplerConfig {
+        kind: SamplerKind::DpmSolverPp2M,
+        ..ddim.clone()
+    };
+    let guided = SamplerConfig {
+        guidance: 1.5,
+        ..ddim.clone()
+    };
+    for sampler in [ddim, dpm, guided, SamplerConfig::default()] {
+        let draw = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let latents = pool.install(|| prior.sample(state.clone(), 50, &sampler, &mut [rng::stream(3, 0)]).unwrap());
+            nn::to_vec(latents).iter().map(|v| v.to_bits()).collect::<Vec<u32>>()
+        };
+        let one = draw(1);
+        assert_eq!(one.len(), 50 * prior.net().z_dim());
+        for threads in [2, 3] {
+            assert!(one == draw(threads), "{:?}: {threads} threads changed the latents", sampler.kind);
+        }
+    }
+}

@@ -352,6 +352,12 @@ impl<'a> Bound<'a> {
         Self::bind(net, cond, host)
     }
 
+    /// Whether the body runs as the host pass, whose latents are computed row by row: a latent's
+    /// prediction does not depend on the other latents of the call (`tests/diffusion_prior.rs`).
+    pub fn on_host(&self) -> bool {
+        matches!(self.terms, BoundTerms::Host { .. })
+    }
+
     fn bind(net: &'a Denoiser, cond: Tensor<2>, host: Option<HostRef<'a>>) -> Self {
         let cond = net.condition(cond, None);
         let terms = match host {

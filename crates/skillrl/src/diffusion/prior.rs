@@ -3,6 +3,7 @@
 
 use std::sync::OnceLock;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::sampler::{self, SamplerConfig, SamplerKind};
@@ -68,9 +69,40 @@ impl LatentPrior {
         let z = net.z_dim();
         let noise: Vec<Tensor<2>> = rngs.iter_mut().map(|r| nn::standard_normal(r, [rows, z], &cond.device())).collect();
         let bound = Bound::with_host(&net, cond, &self.host);
-        let latents = sampler::sample_grouped(&bound, &self.schedule, sampler, Tensor::cat(noise, 0), rngs);
+        let noise = Tensor::cat(noise, 0);
+        let parts = if n == 1 && bound.on_host() && !sampler.draws_ancestral_noise() {
+            rayon::current_num_threads().min(rows / MIN_PART_ROWS)
+        } else {
+            1
+        };
+        let latents = if parts > 1 {
+            sample_in_parts(&bound, &self.schedule, sampler, noise, parts)
+        } else {
+            sampler::sample_grouped(&bound, &self.schedule, sampler, noise, rngs)
+        };
         Ok(latents.to_device(&device))
     }
+}
+
+/// Fewest latents per part of [`sample_in_parts`].
+const MIN_PART_ROWS: usize = 16;
+
+/// A sampler without ancestral noise run from `noise` = z_T in `parts` near-equal parts of its
+/// rows, side by side on rayon's pool: one state's samples (an episode's decision) then use every
+/// core, where the host pass's tiles of one state are a single task per step. The latents are
+/// those of one call, bit for bit: the host pass computes each latent's prediction alone
+/// ([`Bound::on_host`]), and nothing else in the sampler mixes rows. One LDCQ decision on 2
+/// cores took 1.7 ms against 2.8 in one part, back to back (`benches/stages.rs`); with a few
+/// idle milliseconds between decisions both were slower on the 2-vCPU VM, and the parts still
+/// ahead (README, issue 7).
+fn sample_in_parts(bound: &Bound<'_>, schedule: &Schedule, sampler: &SamplerConfig, noise: Tensor<2>, parts: usize) -> Tensor<2> {
+    let [rows, z] = noise.dims();
+    let bounds: Vec<usize> = (0..=parts).map(|i| i * rows / parts).collect();
+    let latents: Vec<Tensor<2>> = bounds
+        .par_windows(2)
+        .map(|w| sampler::sample_from_terminal(bound, schedule, sampler, noise.clone().slice([w[0]..w[1], 0..z])))
+        .collect();
+    Tensor::cat(latents, 0)
 }
 
 /// How a policy samples the prior at decision time.

@@ -161,6 +161,12 @@ impl SamplerConfig {
         Ok(())
     }
 
+    /// Whether the sampler draws noise after z_T (DDPM, DDIM with η > 0). Without, each latent's
+    /// trajectory is a function of its own z_T: the latents of a call can be sampled in parts.
+    pub fn draws_ancestral_noise(&self) -> bool {
+        self.kind == SamplerKind::Ddpm || self.eta > 0.0
+    }
+
     /// The timesteps visited, from T down to the final 0: every t for DDPM, the trailing
     /// spacing of the module docs for DDIM and DPM-Solver++. One model evaluation (two with
     /// guidance) per element but the last.
@@ -212,6 +218,36 @@ pub fn sample_grouped<M: X0Predictor + ?Sized>(
     noise: Tensor<2>,
     rngs: &mut [Rng],
 ) -> Tensor<2> {
+    run(model, schedule, cfg, noise, &mut |shape, device| group_noise(rngs, shape, device))
+}
+
+/// [`sample`] for a sampler that draws no ancestral noise
+/// ([`SamplerConfig::draws_ancestral_noise`]): the latents from `noise` = z_T alone.
+///
+/// # Panics
+/// As [`sample`], and if the sampler draws ancestral noise.
+pub fn sample_from_terminal<M: X0Predictor + ?Sized>(model: &M, schedule: &Schedule, cfg: &SamplerConfig, noise: Tensor<2>) -> Tensor<2> {
+    assert!(
+        !cfg.draws_ancestral_noise(),
+        "diffusion::sample_from_terminal: {:?} draws ancestral noise",
+        cfg.kind
+    );
+    run(model, schedule, cfg, noise, &mut |_, _| {
+        unreachable!("a sampler without ancestral noise drew some")
+    })
+}
+
+/// N(0, I) of a shape on a device: a sampler's ancestral noise.
+type AncestralNoise<'a> = dyn FnMut([usize; 2], &Device) -> Tensor<2> + 'a;
+
+/// The reverse process from z_T = `noise`, its ancestral noise from `ancestral`.
+fn run<M: X0Predictor + ?Sized>(
+    model: &M,
+    schedule: &Schedule,
+    cfg: &SamplerConfig,
+    noise: Tensor<2>,
+    ancestral: &mut AncestralNoise,
+) -> Tensor<2> {
     if let Err(e) = cfg.validate(schedule) {
         panic!("diffusion::sample: {e}");
     }
@@ -223,13 +259,13 @@ pub fn sample_grouped<M: X0Predictor + ?Sized>(
         SamplerKind::Ddpm => {
             for &t in &ts[..ts.len() - 1] {
                 let x0 = guided(model, z.clone(), t, cfg.guidance, shape);
-                z = ddpm_step(schedule, t, cfg.ddpm_variance).apply(z, x0, rngs, &device);
+                z = ddpm_step(schedule, t, cfg.ddpm_variance).apply(z, x0, ancestral, &device);
             }
         }
         SamplerKind::Ddim => {
             for w in ts.windows(2) {
                 let x0 = guided(model, z.clone(), w[0], cfg.guidance, shape);
-                z = ddim_step(schedule, w[0], w[1], cfg.eta).apply(z, x0, rngs, &device);
+                z = ddim_step(schedule, w[0], w[1], cfg.eta).apply(z, x0, ancestral, &device);
             }
         }
         SamplerKind::DpmSolverPp2M => {
@@ -246,7 +282,7 @@ pub fn sample_grouped<M: X0Predictor + ?Sized>(
                     _ => x0.clone(),
                 };
                 // The first-order exponential-integrator coefficients are DDIM's at η = 0.
-                z = ddim_step(schedule, t, s, 0.0).apply(z, d, rngs, &device);
+                z = ddim_step(schedule, t, s, 0.0).apply(z, d, ancestral, &device);
                 history = Some((x0, h));
             }
         }
@@ -254,7 +290,7 @@ pub fn sample_grouped<M: X0Predictor + ?Sized>(
     let last = ddpm_step(schedule, 1, cfg.ddpm_variance);
     for _ in 0..cfg.extra_steps {
         let x0 = guided(model, z.clone(), 1, cfg.guidance, shape);
-        z = last.apply(z, x0, rngs, &device);
+        z = last.apply(z, x0, ancestral, &device);
     }
     z
 }
@@ -307,10 +343,10 @@ struct Step {
 }
 
 impl Step {
-    fn apply(self, z: Tensor<2>, x0: Tensor<2>, rngs: &mut [Rng], device: &Device) -> Tensor<2> {
+    fn apply(self, z: Tensor<2>, x0: Tensor<2>, ancestral: &mut AncestralNoise, device: &Device) -> Tensor<2> {
         let mean = z.clone().mul_scalar(self.z) + x0.mul_scalar(self.x0);
         if self.sigma > 0.0 {
-            mean + group_noise(rngs, z.dims(), device).mul_scalar(self.sigma)
+            mean + ancestral(z.dims(), device).mul_scalar(self.sigma)
         } else {
             mean
         }

@@ -344,7 +344,14 @@ fn dead_codes_are_reseeded_to_encoder_outputs() {
 fn vq_overfits_a_tiny_dataset() {
     let data = dataset(8);
     let dir = tempfile::tempdir().unwrap();
-    let cfg = stage(400, small(8, 2));
+    let mut cfg = stage(400, small(8, 2));
+    // Decayed to 0, so that the check reads a converged fit rather than wherever Adam's jitter at
+    // lr 3e-3 left the last step (0.0012–0.0197 at 400–800 constant-lr steps on an AMD EPYC).
+    cfg.train.optim.schedule = nn::Schedule::Cosine {
+        warmup_steps: 0,
+        total_steps: 400,
+        final_fraction: 0.0,
+    };
     let (m, state) = train_vq(&data, &cfg, dir.path(), &mut |_| {}).unwrap();
     assert_eq!(state.step, 400);
     // Reconstruct every training chunk from its quantised latent and the decoder's mean action.

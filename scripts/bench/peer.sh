@@ -11,7 +11,7 @@
 # table gives each side's share.
 #
 # Environment: THREADS (2), REPS (10 timed calls per stage and side, after WARMUP = 2 untimed
-# ones), CARGO_TARGET_DIR. Creates the peer's venv on first use (bench/peer/setup.sh). The raw
+# ones; DECISION_REPS = 200 and 20 for policy_decision_1, see below), CARGO_TARGET_DIR. Creates the peer's venv on first use (bench/peer/setup.sh). The raw
 # JSON lines go to stderr as they arrive, the table to stdout. The machine's load (uptime) is
 # printed before and after: other jobs on the machine skew both sides.
 set -euo pipefail
@@ -45,8 +45,15 @@ else
 fi
 raw="$(mktemp)"
 trap 'rm -f "$raw"' EXIT
-run_ours() { "$ours" --stage "$1" --reps "$reps" --warmup "$warmup"; }
-run_peer() { "$peer_python" bench/peer/peer.py --stage "$1" --reps "$reps" --warmup "$warmup" --threads "$threads"; }
+# One episode's decision is a latency of a few milliseconds, which on the 2-vCPU VM depends on
+# whether the second core has just been busy: its first few dozen calls in a process run up to
+# twice as slow, for both sides. It is timed back to back over at least DECISION_REPS calls
+# (200) after at least 20 warm-up calls, so that the median is the steady state.
+decision_reps="${DECISION_REPS:-200}"
+reps_of() { if [ "$1" = policy_decision_1 ] && (( reps < decision_reps )); then echo "$decision_reps"; else echo "$reps"; fi; }
+warmup_of() { if [ "$1" = policy_decision_1 ] && (( warmup < 20 )); then echo 20; else echo "$warmup"; fi; }
+run_ours() { "$ours" --stage "$1" --reps "$(reps_of "$1")" --warmup "$(warmup_of "$1")"; }
+run_peer() { "$peer_python" bench/peer/peer.py --stage "$1" --reps "$(reps_of "$1")" --warmup "$(warmup_of "$1")" --threads "$threads"; }
 load_before="$(uptime)"
 for i in "${!stages[@]}"; do
     s="${stages[$i]}"
@@ -60,7 +67,7 @@ for i in "${!stages[@]}"; do
 done
 load_after="$(uptime)"
 
-echo "Threads $threads per side (OMP_WAIT_POLICY=$OMP_WAIT_POLICY); median of $reps calls after $warmup warm-up calls; $(nproc) CPUs."
+echo "Threads $threads per side (OMP_WAIT_POLICY=$OMP_WAIT_POLICY); median of $reps calls after $warmup warm-up calls ($(reps_of policy_decision_1) after $(warmup_of policy_decision_1) for policy_decision_1); $(nproc) CPUs: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)."
 echo "Load before: $load_before"
 echo "Load after:  $load_after"
 echo

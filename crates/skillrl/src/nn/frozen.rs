@@ -19,7 +19,8 @@ use super::{Activation, LayerNorm, Linear, Mlp, to_vec};
 /// 32 KiB, so that a tile's whole trip through the network stays in this CPU's L2. Tiles of 64,
 /// 128 and 256 rows measured within 15% of each other (DDIM-10 for 100 × 50 latents). Cutting one
 /// state's 50 latents into two tiles, so that a single episode's decision used both cores,
-/// measured no faster (the second worker's wake-up costs what the halved tile saves).
+/// measured no faster (the second worker's wake-up costs what the halved tile saves): a single
+/// state's sampling is split into whole trajectories instead (`diffusion::prior`).
 pub const TILE_ROWS: usize = 64;
 
 /// The tiles (first row, rows) of `rows` rows that come in groups of `group` (one state's

@@ -13,7 +13,7 @@
 //! chain per output over k in order, then one add to the destination), so its results are the
 //! same bits (tested), and switching kernels changes no output of the library.
 //!
-//! The kernel is written once over the few vector operations it needs ([`direct`]'s `Isa`) and
+//! The kernel is written once over the few vector operations it needs (`direct`'s `Isa` trait) and
 //! compiled for AVX-512 and for AVX2 with FMA, so that CPUs without AVX-512 (the AMD EPYC build
 //! machines) skip gemm's driver too: there the driver and its edge kernel were 13% of a profile
 //! of one decision.

@@ -363,7 +363,8 @@ mod direct {
                         Epilogue::Store => Tail::Store,
                     },
                 };
-                // SAFETY: the block's rows and columns lie inside the three matrices.
+                // SAFETY: the block's rows and columns lie inside the three matrices. (An AVX2
+                // block has at most two vectors: its three- and four-vector arms never run.)
                 unsafe {
                     match vectors {
                         4 => rows_of::<I, 4>(rows, at),
